@@ -7,10 +7,18 @@
 
 pub mod camera;
 pub mod carla;
+pub mod expert;
 pub mod frame;
+pub mod render;
 pub mod rng;
+pub mod sim;
+pub mod track;
+pub mod vehicle;
+pub mod weather;
+pub mod world;
 
 pub use camera::{CameraSpec, Mount};
 pub use carla::{SceneClass, TagSet, Weather};
 pub use frame::{Frame, MAX_DEPTH_M};
 pub use rng::Rng;
+pub use sim::{record_expert, LaneStatus, Record, Scenario, SimConfig, Simulator, StepReport};

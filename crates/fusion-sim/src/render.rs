@@ -1,0 +1,969 @@
+//! Software renderer: one ray per pixel gives RGB, depth and semantics.
+//!
+//! The ground (road, markings, curbs, sidewalks, grass) is intersected
+//! analytically against the road's centreline description; solids are
+//! ray-cast only inside their projected screen rectangle, z-buffer style.
+//! Depth is the hit's camera-forward distance, as CARLA's depth camera
+//! reports it: rays are scaled so their forward component is 1, so the ray
+//! parameter at a hit is the depth. Weather enters only in [`shade`], after
+//! all geometry is fixed, so it can never change depth or semantics.
+
+use crate::camera::CameraSpec;
+use crate::carla::SceneClass;
+use crate::frame::{Frame, MAX_DEPTH_M};
+use crate::rng::Rng;
+use crate::weather::{Atmosphere, Rgb};
+use crate::world::{Material, Shape, World};
+
+/// Where the car is: centre on the ground, heading (radians, CARLA
+/// convention) and its arc length along the track (a search hint).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ViewPose {
+    pub x: f64,
+    pub y: f64,
+    pub yaw: f64,
+    pub track_s: f64,
+}
+
+/// How far ahead and behind (in track arc length) geometry is gathered.
+const LOOK_BEHIND_M: f64 = 40.0;
+const LOOK_AHEAD_M: f64 = 160.0;
+/// Solids farther than this from the camera are not drawn (haze hides them).
+const DRAW_DISTANCE_M: f32 = 140.0;
+const NEAR_M: f32 = 0.05;
+
+/// Lane marking widths and dash pattern, metres.
+const MARK_HALF_WIDTH: f32 = 0.1;
+const EDGE_LINE_INSET: f32 = 0.3;
+const DASH_ON: f32 = 3.0;
+const DASH_PERIOD: f32 = 9.0;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Surface {
+    Sky,
+    Asphalt,
+    Marking,
+    Sidewalk,
+    Curb,
+    Grass,
+    Solid(Material),
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Hit {
+    t: f32,
+    class: SceneClass,
+    surface: Surface,
+    normal: [f32; 3],
+    /// Surface coordinates for patterns (facade: along, up), metres.
+    uv: [f32; 2],
+}
+
+const SKY_HIT: Hit = Hit {
+    t: MAX_DEPTH_M,
+    class: SceneClass::Sky,
+    surface: Surface::Sky,
+    normal: [0.0, 0.0, 1.0],
+    uv: [0.0, 0.0],
+};
+
+/// A road segment relative to the camera, prepared for per-pixel queries.
+#[derive(Debug, Clone, Copy)]
+enum LocalSegment {
+    Straight {
+        origin: [f32; 2],
+        tangent: [f32; 2],
+        length: f32,
+        s0: f32,
+    },
+    Arc {
+        centre: [f32; 2],
+        radius: f32,
+        sign: f32,
+        a0: [f32; 2],
+        a1: [f32; 2],
+        s0: f32,
+    },
+}
+
+impl LocalSegment {
+    /// (signed lateral offset, segment) if `p` lies in the segment's slice.
+    #[inline]
+    fn lateral(&self, p: [f32; 2]) -> Option<f32> {
+        match *self {
+            LocalSegment::Straight {
+                origin,
+                tangent,
+                length,
+                ..
+            } => {
+                let (dx, dy) = (p[0] - origin[0], p[1] - origin[1]);
+                let u = dx * tangent[0] + dy * tangent[1];
+                (0.0..=length)
+                    .contains(&u)
+                    .then(|| -dx * tangent[1] + dy * tangent[0])
+            }
+            LocalSegment::Arc {
+                centre,
+                radius,
+                sign,
+                a0,
+                a1,
+                ..
+            } => {
+                let (vx, vy) = (p[0] - centre[0], p[1] - centre[1]);
+                // Inside the wedge swept from a0 to a1 (at most 180 degrees).
+                let c0 = (a0[0] * vy - a0[1] * vx) * sign;
+                let c1 = (vx * a1[1] - vy * a1[0]) * sign;
+                (c0 >= 0.0 && c1 >= 0.0).then(|| sign * (radius - (vx * vx + vy * vy).sqrt()))
+            }
+        }
+    }
+
+    /// Track arc length of `p` (only called for points known to be inside).
+    fn arc_length(&self, p: [f32; 2]) -> f32 {
+        match *self {
+            LocalSegment::Straight {
+                origin,
+                tangent,
+                s0,
+                ..
+            } => s0 + (p[0] - origin[0]) * tangent[0] + (p[1] - origin[1]) * tangent[1],
+            LocalSegment::Arc {
+                centre,
+                radius,
+                sign,
+                a0,
+                s0,
+                ..
+            } => {
+                let (vx, vy) = (p[0] - centre[0], p[1] - centre[1]);
+                let angle = (a0[0] * vy - a0[1] * vx).atan2(a0[0] * vx + a0[1] * vy);
+                s0 + angle * sign * radius
+            }
+        }
+    }
+}
+
+/// A solid relative to the camera.
+#[derive(Debug, Clone, Copy)]
+struct LocalSolid {
+    shape: LocalShape,
+    class: SceneClass,
+    material: Material,
+    /// Screen rectangle (inclusive), in pixels.
+    cols: (u32, u32),
+    rows: (u32, u32),
+}
+
+#[derive(Debug, Clone, Copy)]
+enum LocalShape {
+    Box {
+        centre: [f32; 3],
+        half: [f32; 3],
+        cos: f32,
+        sin: f32,
+    },
+    Sphere {
+        centre: [f32; 3],
+        radius: f32,
+    },
+}
+
+/// Reusable renderer for one camera; keeps its buffers between frames.
+#[derive(Debug, Clone)]
+pub struct Renderer {
+    camera: CameraSpec,
+    /// Camera-frame rays (forward = 1, right, down) per pixel.
+    rays: Vec<[f32; 2]>,
+    hits: Vec<Hit>,
+    segments: Vec<LocalSegment>,
+    solids: Vec<LocalSolid>,
+}
+
+impl Renderer {
+    pub fn new(camera: CameraSpec) -> Renderer {
+        let mut rays = Vec::with_capacity((camera.width * camera.height) as usize);
+        for row in 0..camera.height {
+            for col in 0..camera.width {
+                let [_, u, v] = camera.ray_camera(col, row);
+                rays.push([u, v]);
+            }
+        }
+        Renderer {
+            camera,
+            rays,
+            hits: Vec::new(),
+            segments: Vec::new(),
+            solids: Vec::new(),
+        }
+    }
+
+    pub fn camera(&self) -> &CameraSpec {
+        &self.camera
+    }
+
+    /// Renders the view from `pose` into `out` (resized if needed).
+    /// `noise_seed` varies per-frame effects such as rain streaks.
+    pub fn render(
+        &mut self,
+        world: &World,
+        pose: ViewPose,
+        atmosphere: &Atmosphere,
+        noise_seed: u64,
+        out: &mut Frame,
+    ) {
+        let cam = self.camera;
+        let w = cam.width;
+        if out.width != w || out.height != cam.height {
+            *out = Frame::new(w, cam.height);
+        }
+        let m = cam.mount;
+        let (sy, cy) = pose.yaw.sin_cos();
+        // Camera position in the world; geometry below is relative to it.
+        let cam_x = pose.x + m.x as f64 * cy - m.y as f64 * sy;
+        let cam_y = pose.y + m.x as f64 * sy + m.y as f64 * cy;
+        let oz = m.z;
+        let yaw = (pose.yaw + (m.yaw_deg as f64).to_radians()) as f32;
+        let pitch = m.pitch_deg.to_radians();
+        let (sp, cp) = pitch.sin_cos();
+        let (syw, cyw) = yaw.sin_cos();
+        let basis = Basis {
+            forward: [cp * cyw, cp * syw, sp],
+            right: [-syw, cyw, 0.0],
+            down: [sp * cyw, sp * syw, -cp],
+        };
+
+        self.prepare_segments(world, pose.track_s, cam_x, cam_y);
+        self.prepare_solids(world, pose.track_s, cam_x, cam_y, oz, &basis);
+
+        let tc = world.track.config.clone();
+        let ground = Ground {
+            curb: tc.half_road() as f32,
+            walk_out: (tc.half_road() + tc.sidewalk_width) as f32,
+            curb_h: tc.curb_height as f32,
+            oz,
+        };
+        self.hits.clear();
+        for &[u, v] in &self.rays {
+            let d = basis.ray(u, v);
+            self.hits.push(ground.intersect(&self.segments, d));
+        }
+        for solid in &self.solids {
+            for row in solid.rows.0..=solid.rows.1 {
+                for col in solid.cols.0..=solid.cols.1 {
+                    let i = (row * w + col) as usize;
+                    let [u, v] = self.rays[i];
+                    let d = basis.ray(u, v);
+                    if let Some(hit) = solid.intersect([0.0, 0.0, oz], d, self.hits[i].t) {
+                        self.hits[i] = hit;
+                    }
+                }
+            }
+        }
+
+        let offset = [cam_x as f32, cam_y as f32];
+        for (i, hit) in self.hits.iter().enumerate() {
+            let [u, v] = self.rays[i];
+            let d = basis.ray(u, v);
+            let rgb = shade(hit, d, [offset[0], offset[1], oz], atmosphere);
+            out.rgb[i * 3..i * 3 + 3].copy_from_slice(&rgb.map(to_u8));
+            out.depth_m[i] = hit.t.min(MAX_DEPTH_M);
+            out.class[i] = hit.class;
+        }
+        if atmosphere.rain > 0.0 {
+            draw_rain(out, atmosphere, noise_seed);
+        }
+    }
+
+    fn prepare_segments(&mut self, world: &World, s: f64, cam_x: f64, cam_y: f64) {
+        self.segments.clear();
+        let track = &world.track;
+        let lo = track.segment_index_at(s - LOOK_BEHIND_M);
+        let hi = track.segment_index_at(s + LOOK_AHEAD_M);
+        for seg in &track.segments[lo..=hi] {
+            let rel = |p: [f64; 2]| [(p[0] - cam_x) as f32, (p[1] - cam_y) as f32];
+            let local = match seg.arc_centre() {
+                None => {
+                    let (sn, cs) = seg.start_yaw.sin_cos();
+                    LocalSegment::Straight {
+                        origin: rel(seg.start),
+                        tangent: [cs as f32, sn as f32],
+                        length: seg.length as f32,
+                        s0: seg.s0 as f32,
+                    }
+                }
+                Some(c) => {
+                    let (end, _) = seg.pose_at(seg.length);
+                    let radius = 1.0 / seg.curvature.abs();
+                    let unit = |p: [f64; 2]| {
+                        [
+                            ((p[0] - c[0]) / radius) as f32,
+                            ((p[1] - c[1]) / radius) as f32,
+                        ]
+                    };
+                    LocalSegment::Arc {
+                        centre: rel(c),
+                        radius: radius as f32,
+                        sign: seg.curvature.signum() as f32,
+                        a0: unit(seg.start),
+                        a1: unit(end),
+                        s0: seg.s0 as f32,
+                    }
+                }
+            };
+            self.segments.push(local);
+        }
+    }
+
+    fn prepare_solids(
+        &mut self,
+        world: &World,
+        s: f64,
+        cam_x: f64,
+        cam_y: f64,
+        oz: f32,
+        basis: &Basis,
+    ) {
+        self.solids.clear();
+        let cam = self.camera;
+        let f = cam.focal_px();
+        let (w, h) = (cam.width as f32, cam.height as f32);
+        for solid in world.solids_near(s - LOOK_BEHIND_M, s + LOOK_AHEAD_M) {
+            let ([fx, fy], radius) = solid.footprint();
+            let (dx, dy) = ((fx - cam_x) as f32, (fy - cam_y) as f32);
+            if (dx * dx + dy * dy).sqrt() - radius as f32 > DRAW_DISTANCE_M {
+                continue;
+            }
+            // Project the bounding corners to find the screen rectangle.
+            let (mut c0, mut c1, mut r0, mut r1) = (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
+            let mut behind = 0;
+            let mut straddles = false;
+            for c in solid.corners() {
+                let p = [
+                    (c[0] - cam_x) as f32,
+                    (c[1] - cam_y) as f32,
+                    c[2] as f32 - oz,
+                ];
+                let z = dot(p, basis.forward);
+                if z <= NEAR_M {
+                    behind += 1;
+                    straddles = true;
+                    continue;
+                }
+                let col = f * dot(p, basis.right) / z + w / 2.0;
+                let row = f * dot(p, basis.down) / z + h / 2.0;
+                c0 = c0.min(col);
+                c1 = c1.max(col);
+                r0 = r0.min(row);
+                r1 = r1.max(row);
+            }
+            if behind == 8 {
+                continue;
+            }
+            if straddles {
+                // Part of it is behind the camera: its projection is unbounded.
+                (c0, c1, r0, r1) = (0.0, w - 1.0, 0.0, h - 1.0);
+            }
+            if c1 < 0.0 || r1 < 0.0 || c0 > w - 1.0 || r0 > h - 1.0 {
+                continue;
+            }
+            let clamp = |x: f32, hi: f32| x.floor().clamp(0.0, hi) as u32;
+            let shape = match solid.shape {
+                Shape::Box { centre, half, yaw } => {
+                    let (sn, cs) = yaw.sin_cos();
+                    LocalShape::Box {
+                        centre: [
+                            (centre[0] - cam_x) as f32,
+                            (centre[1] - cam_y) as f32,
+                            centre[2] as f32,
+                        ],
+                        half: half.map(|x| x as f32),
+                        cos: cs as f32,
+                        sin: sn as f32,
+                    }
+                }
+                Shape::Sphere { centre, radius } => LocalShape::Sphere {
+                    centre: [
+                        (centre[0] - cam_x) as f32,
+                        (centre[1] - cam_y) as f32,
+                        centre[2] as f32,
+                    ],
+                    radius: radius as f32,
+                },
+            };
+            self.solids.push(LocalSolid {
+                shape,
+                class: solid.class,
+                material: solid.material,
+                cols: (clamp(c0, w - 1.0), clamp(c1 + 1.0, w - 1.0)),
+                rows: (clamp(r0, h - 1.0), clamp(r1 + 1.0, h - 1.0)),
+            });
+        }
+    }
+}
+
+struct Basis {
+    forward: [f32; 3],
+    right: [f32; 3],
+    down: [f32; 3],
+}
+
+impl Basis {
+    /// World direction of camera ray (1, u, v).
+    #[inline]
+    fn ray(&self, u: f32, v: f32) -> [f32; 3] {
+        [
+            self.forward[0] + u * self.right[0] + v * self.down[0],
+            self.forward[1] + u * self.right[1] + v * self.down[1],
+            self.forward[2] + u * self.right[2] + v * self.down[2],
+        ]
+    }
+}
+
+#[inline]
+fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+struct Ground {
+    curb: f32,
+    walk_out: f32,
+    curb_h: f32,
+    oz: f32,
+}
+
+impl Ground {
+    fn lateral(segments: &[LocalSegment], p: [f32; 2]) -> Option<(f32, usize)> {
+        let mut best: Option<(f32, usize)> = None;
+        for (i, seg) in segments.iter().enumerate() {
+            if let Some(d) = seg.lateral(p) {
+                if best.is_none_or(|(b, _)| d.abs() < b.abs()) {
+                    best = Some((d, i));
+                }
+            }
+        }
+        best
+    }
+
+    /// Road, curb face, sidewalk or grass: the sidewalk and everything
+    /// beyond it are a plane `curb_h` above the road.
+    fn intersect(&self, segments: &[LocalSegment], d: [f32; 3]) -> Hit {
+        if d[2] >= -1e-6 {
+            return SKY_HIT;
+        }
+        let t_top = (self.curb_h - self.oz) / d[2];
+        let p_top = [t_top * d[0], t_top * d[1]];
+        let top = Self::lateral(segments, p_top);
+        let up = [0.0, 0.0, 1.0];
+        match top {
+            Some((lat, _)) if lat.abs() <= self.curb => {
+                // Over the carriageway at curb height: it lands on the road
+                // unless it meets a curb face on the way down.
+                let t_road = -self.oz / d[2];
+                let p_road = [t_road * d[0], t_road * d[1]];
+                match Self::lateral(segments, p_road) {
+                    Some((lat_road, seg)) if lat_road.abs() <= self.curb => {
+                        let a = lat_road.abs();
+                        let on_edge_line =
+                            (a - (self.curb - EDGE_LINE_INSET)).abs() < MARK_HALF_WIDTH;
+                        let on_dash = a < MARK_HALF_WIDTH
+                            && segments[seg].arc_length(p_road).rem_euclid(DASH_PERIOD) < DASH_ON;
+                        let marking = on_edge_line || on_dash;
+                        Hit {
+                            t: t_road.min(MAX_DEPTH_M),
+                            class: if marking {
+                                SceneClass::RoadLine
+                            } else {
+                                SceneClass::Road
+                            },
+                            surface: if marking {
+                                Surface::Marking
+                            } else {
+                                Surface::Asphalt
+                            },
+                            normal: up,
+                            uv: [0.0, 0.0],
+                        }
+                    }
+                    other => {
+                        // Where the ray crosses |lateral| == curb between the two heights.
+                        let t = match other {
+                            Some((lat_road, _)) => {
+                                let k = (self.curb - lat.abs())
+                                    / (lat_road.abs() - lat.abs()).max(1e-6);
+                                t_top + (t_road - t_top) * k.clamp(0.0, 1.0)
+                            }
+                            None => t_road,
+                        };
+                        // A curb face seen from the road faces back along the ray.
+                        let hl = (d[0] * d[0] + d[1] * d[1]).sqrt().max(1e-6);
+                        Hit {
+                            t: t.min(MAX_DEPTH_M),
+                            class: SceneClass::Sidewalk,
+                            surface: Surface::Curb,
+                            normal: [-d[0] / hl, -d[1] / hl, 0.0],
+                            uv: [0.0, 0.0],
+                        }
+                    }
+                }
+            }
+            Some((lat, _)) if lat.abs() <= self.walk_out => Hit {
+                t: t_top.min(MAX_DEPTH_M),
+                class: SceneClass::Sidewalk,
+                surface: Surface::Sidewalk,
+                normal: up,
+                uv: [lat.abs() - self.curb, 0.0],
+            },
+            _ => Hit {
+                t: t_top.min(MAX_DEPTH_M),
+                class: SceneClass::Terrain,
+                surface: Surface::Grass,
+                normal: up,
+                uv: [0.0, 0.0],
+            },
+        }
+    }
+}
+
+impl LocalSolid {
+    /// Nearest hit closer than `t_max`.
+    fn intersect(&self, o: [f32; 3], d: [f32; 3], t_max: f32) -> Option<Hit> {
+        match self.shape {
+            LocalShape::Box {
+                centre,
+                half,
+                cos,
+                sin,
+            } => {
+                // Into the box frame: rotate by -yaw about z.
+                let rel = [o[0] - centre[0], o[1] - centre[1], o[2] - centre[2]];
+                let lo = [
+                    rel[0] * cos + rel[1] * sin,
+                    -rel[0] * sin + rel[1] * cos,
+                    rel[2],
+                ];
+                let ld = [d[0] * cos + d[1] * sin, -d[0] * sin + d[1] * cos, d[2]];
+                let mut t_near = f32::MIN;
+                let mut t_far = f32::MAX;
+                let mut axis = 0;
+                for k in 0..3 {
+                    if ld[k].abs() < 1e-9 {
+                        if lo[k].abs() > half[k] {
+                            return None;
+                        }
+                        continue;
+                    }
+                    let inv = 1.0 / ld[k];
+                    let mut t0 = (-half[k] - lo[k]) * inv;
+                    let mut t1 = (half[k] - lo[k]) * inv;
+                    if t0 > t1 {
+                        std::mem::swap(&mut t0, &mut t1);
+                    }
+                    if t0 > t_near {
+                        t_near = t0;
+                        axis = k;
+                    }
+                    t_far = t_far.min(t1);
+                }
+                if t_near > t_far || t_near < NEAR_M || t_near >= t_max {
+                    return None;
+                }
+                let p = [
+                    lo[0] + t_near * ld[0],
+                    lo[1] + t_near * ld[1],
+                    lo[2] + t_near * ld[2],
+                ];
+                let s = -ld[axis].signum();
+                let local_n = match axis {
+                    0 => [s, 0.0, 0.0],
+                    1 => [0.0, s, 0.0],
+                    _ => [0.0, 0.0, s],
+                };
+                let normal = [
+                    local_n[0] * cos - local_n[1] * sin,
+                    local_n[0] * sin + local_n[1] * cos,
+                    local_n[2],
+                ];
+                // Facade coordinates: along the face, and height above the base.
+                let along = if axis == 0 {
+                    p[1] + half[1]
+                } else {
+                    p[0] + half[0]
+                };
+                let uv = [along, p[2] + half[2]];
+                Some(Hit {
+                    t: t_near,
+                    class: self.class,
+                    surface: Surface::Solid(self.material),
+                    normal,
+                    uv,
+                })
+            }
+            LocalShape::Sphere { centre, radius } => {
+                let oc = [o[0] - centre[0], o[1] - centre[1], o[2] - centre[2]];
+                let a = dot(d, d);
+                let b = dot(oc, d);
+                let c = dot(oc, oc) - radius * radius;
+                let disc = b * b - a * c;
+                if disc < 0.0 {
+                    return None;
+                }
+                let t = (-b - disc.sqrt()) / a;
+                if t < NEAR_M || t >= t_max {
+                    return None;
+                }
+                let p = [oc[0] + t * d[0], oc[1] + t * d[1], oc[2] + t * d[2]];
+                let normal = p.map(|x| x / radius);
+                Some(Hit {
+                    t,
+                    class: self.class,
+                    surface: Surface::Solid(self.material),
+                    normal,
+                    uv: [p[0] + centre[0], p[1] + centre[1] + p[2]],
+                })
+            }
+        }
+    }
+}
+
+// ---------------------------------------------------------------- shading
+
+fn to_u8(x: f32) -> u8 {
+    (x.clamp(0.0, 1.0) * 255.0 + 0.5) as u8
+}
+
+fn hash2(x: i32, y: i32) -> f32 {
+    let mut h = (x as u32).wrapping_mul(0x8DA6_B343) ^ (y as u32).wrapping_mul(0xD816_3841);
+    h = (h ^ (h >> 13)).wrapping_mul(0x5BD1_E995);
+    h ^= h >> 15;
+    (h & 0x00FF_FFFF) as f32 / 16_777_216.0
+}
+
+/// Smooth value noise in [0, 1).
+fn value_noise(x: f32, y: f32) -> f32 {
+    let (xf, yf) = (x.floor(), y.floor());
+    let (xi, yi) = (xf as i32, yf as i32);
+    let (tx, ty) = (x - xf, y - yf);
+    let (sx, sy) = (tx * tx * (3.0 - 2.0 * tx), ty * ty * (3.0 - 2.0 * ty));
+    let a = hash2(xi, yi);
+    let b = hash2(xi + 1, yi);
+    let c = hash2(xi, yi + 1);
+    let d = hash2(xi + 1, yi + 1);
+    let top = a + (b - a) * sx;
+    let bottom = c + (d - c) * sx;
+    top + (bottom - top) * sy
+}
+
+fn mul(a: Rgb, k: f32) -> Rgb {
+    [a[0] * k, a[1] * k, a[2] * k]
+}
+
+fn add(a: Rgb, b: Rgb) -> Rgb {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
+}
+
+fn modulate(a: Rgb, b: Rgb) -> Rgb {
+    [a[0] * b[0], a[1] * b[1], a[2] * b[2]]
+}
+
+fn mix(a: Rgb, b: Rgb, t: f32) -> Rgb {
+    [
+        a[0] + (b[0] - a[0]) * t,
+        a[1] + (b[1] - a[1]) * t,
+        a[2] + (b[2] - a[2]) * t,
+    ]
+}
+
+fn normalize(v: [f32; 3]) -> [f32; 3] {
+    let n = dot(v, v).sqrt();
+    [v[0] / n, v[1] / n, v[2] / n]
+}
+
+const FACADES: [Rgb; 6] = [
+    [0.74, 0.64, 0.5],
+    [0.58, 0.32, 0.26],
+    [0.82, 0.8, 0.74],
+    [0.47, 0.49, 0.52],
+    [0.64, 0.57, 0.43],
+    [0.52, 0.4, 0.32],
+];
+const FOLIAGE: [Rgb; 3] = [[0.2, 0.38, 0.13], [0.27, 0.44, 0.16], [0.16, 0.31, 0.15]];
+
+/// Colour of the sky (and of what is reflected in wet surfaces) along unit direction `dn`.
+fn sky(dn: [f32; 3], a: &Atmosphere) -> Rgb {
+    let up = dn[2].max(0.0);
+    let mut c = mix(a.sky_horizon, a.sky_zenith, (up * 2.5).min(1.0).powf(0.7));
+    let sun = a.sun_direction();
+    let cos_sun = dot(dn, sun).max(0.0);
+    let glow = cos_sun.powi(8) * 0.45 + cos_sun.powi(256) * 2.0;
+    c = add(c, mul(a.sun_colour, glow * (1.0 - 0.6 * a.cloudiness)));
+    if a.cloudiness > 0.0 && up > 0.01 {
+        let (px, py) = (dn[0] / (up + 0.15) * 3.0, dn[1] / (up + 0.15) * 3.0);
+        let n = value_noise(px, py) * 0.65 + value_noise(px * 2.7, py * 2.7) * 0.35;
+        let cover = ((n - (1.0 - a.cloudiness)) * 3.0).clamp(0.0, 1.0);
+        c = mix(c, mul(a.sky_horizon, 0.9), cover * 0.8);
+    }
+    c
+}
+
+fn shade(hit: &Hit, d: [f32; 3], origin: [f32; 3], a: &Atmosphere) -> Rgb {
+    let dn = normalize(d);
+    if hit.surface == Surface::Sky {
+        return mul(sky(dn, a), a.exposure);
+    }
+    let p = [
+        origin[0] + hit.t * d[0],
+        origin[1] + hit.t * d[1],
+        origin[2] + hit.t * d[2],
+    ];
+    let grain = value_noise(p[0] * 3.1, p[1] * 3.1);
+    let blotch = value_noise(p[0] * 0.35 + 17.0, p[1] * 0.35);
+    let mut emissive: Rgb = [0.0; 3];
+    let mut horizontal = false;
+    let base: Rgb = match hit.surface {
+        Surface::Asphalt => {
+            horizontal = true;
+            let k = 0.28 + 0.05 * grain + 0.05 * blotch;
+            [k, k, k * 1.04]
+        }
+        Surface::Marking => {
+            horizontal = true;
+            mul([0.86, 0.85, 0.8], 0.92 + 0.08 * grain)
+        }
+        Surface::Sidewalk => {
+            horizontal = true;
+            let tile =
+                ((p[0].rem_euclid(1.0) < 0.05) || (p[1].rem_euclid(1.0) < 0.05)) as u8 as f32;
+            mul([0.64, 0.61, 0.57], 0.95 + 0.08 * grain - 0.12 * tile)
+        }
+        Surface::Curb => [0.74, 0.73, 0.7],
+        Surface::Grass => mul([0.3, 0.46, 0.17], 0.8 + 0.3 * blotch + 0.1 * grain),
+        Surface::Solid(material) => match material {
+            Material::Facade {
+                palette,
+                lit_windows,
+            } => {
+                let [u, v] = hit.uv;
+                let wall = FACADES[palette as usize % FACADES.len()];
+                let in_window = hit.normal[2].abs() < 0.5
+                    && v > 1.0
+                    && u.rem_euclid(3.0) > 0.9
+                    && u.rem_euclid(3.0) < 2.2
+                    && v.rem_euclid(3.2) > 1.0
+                    && v.rem_euclid(3.2) < 2.4;
+                if in_window {
+                    let cell = hash2((u / 3.0).floor() as i32, (v / 3.2).floor() as i32);
+                    if a.lit_windows && lit_windows && cell > 0.45 {
+                        emissive = mul([1.0, 0.78, 0.42], 0.75);
+                    }
+                    mul([0.2, 0.25, 0.32], 0.8 + 0.4 * cell)
+                } else if hit.normal[2] > 0.5 {
+                    [0.35, 0.34, 0.33]
+                } else {
+                    mul(wall, 0.93 + 0.07 * grain)
+                }
+            }
+            Material::Wall => mul([0.62, 0.6, 0.56], 0.9 + 0.1 * grain),
+            Material::Fence => {
+                let slat = (hit.uv[0].rem_euclid(0.25) < 0.05) as u8 as f32;
+                mul([0.42, 0.33, 0.24], 1.0 - 0.35 * slat)
+            }
+            Material::Metal => [0.42, 0.44, 0.47],
+            Material::SignFace => [0.12, 0.3, 0.78],
+            Material::Bark => [0.3, 0.22, 0.15],
+            Material::Foliage { tone } => {
+                let n = value_noise(hit.uv[0] * 2.0, hit.uv[1] * 2.0);
+                mul(FOLIAGE[tone as usize % FOLIAGE.len()], 0.75 + 0.5 * n)
+            }
+        },
+        Surface::Sky => unreachable!("handled above"),
+    };
+    let sun = a.sun_direction();
+    let lambert = dot(hit.normal, sun).max(0.0);
+    // Sky light is weaker on vertical faces than on the ground.
+    let sky_light = 0.75 + 0.25 * hit.normal[2].max(0.0);
+    let light = add(
+        mul(a.ambient, sky_light),
+        mul(a.sun_colour, a.sun_intensity * lambert),
+    );
+    let mut c = add(modulate(base, light), emissive);
+    if horizontal && a.wetness > 0.0 {
+        // Wet ground darkens and mirrors the sky; puddles mirror it more.
+        let puddle = ((value_noise(p[0] * 0.6, p[1] * 0.6) - 0.45) * 4.0).clamp(0.0, 1.0);
+        let cos_view = (-dn[2]).clamp(0.0, 1.0);
+        let fresnel = 0.05 + 0.95 * (1.0 - cos_view).powi(5);
+        let reflect = sky([dn[0], dn[1], -dn[2]], a);
+        let k = a.wetness * (0.35 + 0.65 * puddle) * (0.3 + 0.7 * fresnel);
+        c = add(mul(c, 1.0 - 0.45 * a.wetness), mul(reflect, k * 1.3));
+    }
+    let distance = hit.t * dot(d, d).sqrt();
+    let fog = 1.0 - (-distance / a.visibility_m).exp();
+    mul(mix(c, a.haze_colour, fog), a.exposure)
+}
+
+/// Slanted streaks of falling rain, drawn over the finished image.
+fn draw_rain(out: &mut Frame, a: &Atmosphere, seed: u64) {
+    let mut rng = Rng::new(seed ^ 0x5241_494E);
+    let (w, h) = (out.width as i32, out.height as i32);
+    let streaks = (a.rain * 220.0) as usize;
+    let colour = [0.78, 0.8, 0.84];
+    for _ in 0..streaks {
+        let x0 = rng.range(-10.0, w as f64) as f32;
+        let y0 = rng.range(-10.0, h as f64) as f32;
+        let len = rng.range(5.0, 14.0) as i32;
+        let alpha = rng.range(0.12, 0.32) as f32;
+        for k in 0..len {
+            let x = (x0 + k as f32 * 0.28) as i32;
+            let y = y0 as i32 + k;
+            if x < 0 || y < 0 || x >= w || y >= h {
+                continue;
+            }
+            let i = ((y * w + x) * 3) as usize;
+            for (value, target) in out.rgb[i..i + 3].iter_mut().zip(colour) {
+                let v = *value as f32 / 255.0;
+                *value = to_u8(v + (target - v) * alpha);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::carla::Weather;
+    use crate::track::{Track, TrackConfig};
+
+    fn world(seed: u64, cfg: &TrackConfig) -> World {
+        let mut rng = Rng::new(seed);
+        let track = Track::generate(cfg, 600.0, &mut rng);
+        World::generate(track, &mut rng)
+    }
+
+    fn view(world: &World, s: f64) -> ViewPose {
+        let (p, yaw) = world
+            .track
+            .point_at(s, world.track.config.right_lane_offset());
+        ViewPose {
+            x: p[0],
+            y: p[1],
+            yaw,
+            track_s: s,
+        }
+    }
+
+    #[test]
+    fn road_depth_on_a_flat_straight_matches_the_pinhole_model() {
+        let cfg = TrackConfig {
+            straight_min: 300.0,
+            straight_max: 300.0,
+            ..TrackConfig::default()
+        };
+        let world = world(2, &cfg);
+        let cam = CameraSpec::default();
+        let mut renderer = Renderer::new(cam);
+        let mut frame = Frame::new(cam.width, cam.height);
+        renderer.render(
+            &world,
+            view(&world, 20.0),
+            &Atmosphere::of(Weather::ClearNoon),
+            0,
+            &mut frame,
+        );
+        let mut checked = 0;
+        for row in 0..cam.height {
+            for col in 0..cam.width {
+                let i = (row * cam.width + col) as usize;
+                if matches!(frame.class[i], SceneClass::Road | SceneClass::RoadLine) {
+                    let expected = cam
+                        .ground_depth(col, row)
+                        .expect("road pixels are below the horizon");
+                    let got = frame.depth_m[i];
+                    assert!(
+                        (got - expected).abs() <= 0.01 * expected,
+                        "({col}, {row}): {got} vs {expected}"
+                    );
+                    checked += 1;
+                }
+            }
+        }
+        assert!(checked > 3000, "only {checked} road pixels");
+    }
+
+    #[test]
+    fn semantic_road_pixels_lie_on_the_road_and_weather_changes_only_rgb() {
+        let world = world(7, &TrackConfig::default());
+        let cam = CameraSpec::default();
+        let mut renderer = Renderer::new(cam);
+        let (mut clear, mut rain) = (Frame::new(128, 128), Frame::new(128, 128));
+        let turn_s = world.track.turns()[0].0;
+        for s in [15.0, turn_s - 10.0, turn_s + 8.0] {
+            let pose = view(&world, s);
+            renderer.render(
+                &world,
+                pose,
+                &Atmosphere::of(Weather::ClearNoon),
+                1,
+                &mut clear,
+            );
+            renderer.render(
+                &world,
+                pose,
+                &Atmosphere::of(Weather::MidRainSunset),
+                1,
+                &mut rain,
+            );
+            assert_eq!(
+                clear.depth_m, rain.depth_m,
+                "depth must not depend on weather"
+            );
+            assert_eq!(
+                clear.class, rain.class,
+                "semantics must not depend on weather"
+            );
+            let differing = clear
+                .rgb
+                .iter()
+                .zip(&rain.rgb)
+                .filter(|(a, b)| a.abs_diff(**b) > 40)
+                .count();
+            assert!(
+                differing > clear.rgb.len() / 3,
+                "MidRainSunset looks too much like ClearNoon"
+            );
+
+            // Back-project every road pixel to the ground and ask the track.
+            let m = cam.mount;
+            let (sy, cy) = pose.yaw.sin_cos();
+            let cam_xy = [pose.x + m.x as f64 * cy, pose.y + m.x as f64 * sy];
+            let pitch = (m.pitch_deg as f64).to_radians();
+            let mut road = 0;
+            for row in 0..cam.height {
+                for col in 0..cam.width {
+                    let i = (row * cam.width + col) as usize;
+                    if clear.class[i] != SceneClass::Road {
+                        continue;
+                    }
+                    let [_, u, v] = cam.ray_camera(col, row).map(|x| x as f64);
+                    let t = clear.depth_m[i] as f64;
+                    let fwd = t * (pitch.cos() + v * pitch.sin());
+                    let right = t * u;
+                    let p = [
+                        cam_xy[0] + fwd * cy - right * sy,
+                        cam_xy[1] + fwd * sy + right * cy,
+                    ];
+                    let local = world
+                        .track
+                        .locate(p, Some(s), 200.0)
+                        .expect("road pixel off every segment");
+                    assert!(
+                        local.d.abs() <= world.track.config.half_road() + 0.05,
+                        "({col}, {row}) at {local:?}"
+                    );
+                    road += 1;
+                }
+            }
+            assert!(road > 2000);
+        }
+    }
+}

@@ -1,0 +1,450 @@
+//! The simulator's step API: `reset`, `observe`, `step`, as a CARLA client
+//! sees a server. `datagen` records the expert through it and `evaluate`
+//! drives a trained model through it in closed loop.
+
+use serde::{Deserialize, Serialize};
+
+use crate::camera::CameraSpec;
+use crate::carla::Weather;
+use crate::expert::{pure_pursuit, ExpertConfig, NoiseConfig, NoiseInjector};
+use crate::frame::Frame;
+use crate::render::{Renderer, ViewPose};
+use crate::rng::Rng;
+use crate::track::{Track, TrackConfig, Turn};
+use crate::vehicle::{Pedals, VehicleConfig, VehicleState};
+use crate::weather::Atmosphere;
+use crate::world::World;
+
+/// Everything that shapes a simulated drive except the weather and the seed.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimConfig {
+    pub camera: CameraSpec,
+    pub track: TrackConfig,
+    pub vehicle: VehicleConfig,
+    pub expert: ExpertConfig,
+}
+
+impl SimConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let c = &self.camera;
+        if c.width == 0 || c.height == 0 {
+            return Err(format!(
+                "camera.width and camera.height must be positive, got {}x{}",
+                c.width, c.height
+            ));
+        }
+        if !(c.fov_deg > 1.0 && c.fov_deg < 179.0) {
+            return Err(format!(
+                "camera.fov_deg must be in (1, 179), got {}",
+                c.fov_deg
+            ));
+        }
+        if c.mount.z as f64 <= self.track.curb_height || !c.mount.z.is_finite() {
+            return Err(format!(
+                "camera.mount.z must be above the curb, got {}",
+                c.mount.z
+            ));
+        }
+        self.track.validate().map_err(|e| format!("track.{e}"))?;
+        self.vehicle
+            .validate()
+            .map_err(|e| format!("vehicle.{e}"))?;
+        Ok(())
+    }
+}
+
+/// Where a drive starts: which generated town, and where on its road.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    /// Seed of the town (road and scenery).
+    pub world_seed: u64,
+    /// Minimum road length to generate, metres.
+    pub track_length_m: f64,
+    /// Start arc length along the road, metres.
+    pub start_s: f64,
+    /// Start offset from the right lane's centre (positive right), metres.
+    pub start_offset_m: f64,
+    /// Start speed, m/s.
+    pub start_speed: f64,
+}
+
+/// How the car sits in its lane.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LaneStatus {
+    /// Arc length along the road, metres.
+    pub s: f64,
+    /// Offset of the car centre from the right lane's centre, positive right, metres.
+    pub lateral_offset_m: f64,
+    /// Car heading minus road heading, degrees, positive right.
+    pub heading_error_deg: f64,
+    /// The car's centre is outside its lane.
+    pub lane_departure: bool,
+    /// A side of the car is over a curb.
+    pub curb_contact: bool,
+}
+
+/// Result of one step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepReport {
+    pub pedals: Pedals,
+    pub lane: LaneStatus,
+    /// The car reached the end of the generated road.
+    pub end_of_road: bool,
+}
+
+/// One simulated car in one generated town.
+pub struct Simulator {
+    cfg: SimConfig,
+    weather: Weather,
+    atmosphere: Atmosphere,
+    world: World,
+    renderer: Renderer,
+    car: VehicleState,
+    s: f64,
+    steps: u64,
+    scenario: Scenario,
+    frame: Frame,
+}
+
+impl Simulator {
+    /// A simulator at `scenario`'s start. `cfg` must have passed [`SimConfig::validate`].
+    pub fn new(cfg: SimConfig, weather: Weather, scenario: Scenario) -> Simulator {
+        let renderer = Renderer::new(cfg.camera);
+        let frame = Frame::new(cfg.camera.width, cfg.camera.height);
+        let world = Self::build_world(&cfg, &scenario);
+        let mut sim = Simulator {
+            atmosphere: Atmosphere::of(weather),
+            weather,
+            world,
+            renderer,
+            car: VehicleState {
+                x: 0.0,
+                y: 0.0,
+                yaw: 0.0,
+                speed: 0.0,
+                steer: 0.0,
+            },
+            s: 0.0,
+            steps: 0,
+            scenario,
+            frame,
+            cfg,
+        };
+        sim.place_car();
+        sim
+    }
+
+    fn build_world(cfg: &SimConfig, scenario: &Scenario) -> World {
+        let mut rng = Rng::new(scenario.world_seed);
+        let track = Track::generate(&cfg.track, scenario.track_length_m, &mut rng);
+        World::generate(track, &mut rng)
+    }
+
+    fn place_car(&mut self) {
+        let sc = self.scenario;
+        let offset = self.cfg.track.right_lane_offset() + sc.start_offset_m;
+        let (p, yaw) = self.world.track.point_at(sc.start_s, offset);
+        self.car = VehicleState {
+            x: p[0],
+            y: p[1],
+            yaw,
+            speed: sc.start_speed,
+            steer: 0.0,
+        };
+        self.s = sc.start_s;
+        self.steps = 0;
+    }
+
+    /// Starts a new drive: a new town when the world seed or length changed.
+    pub fn reset(&mut self, scenario: Scenario) {
+        if scenario.world_seed != self.scenario.world_seed
+            || scenario.track_length_m != self.scenario.track_length_m
+        {
+            self.world = Self::build_world(&self.cfg, &scenario);
+        }
+        self.scenario = scenario;
+        self.place_car();
+    }
+
+    pub fn set_weather(&mut self, weather: Weather) {
+        self.weather = weather;
+        self.atmosphere = Atmosphere::of(weather);
+    }
+
+    pub fn weather(&self) -> Weather {
+        self.weather
+    }
+
+    pub fn config(&self) -> &SimConfig {
+        &self.cfg
+    }
+
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    pub fn track(&self) -> &Track {
+        &self.world.track
+    }
+
+    pub fn car(&self) -> &VehicleState {
+        &self.car
+    }
+
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    /// Renders the camera at the current pose.
+    pub fn observe(&mut self) -> &Frame {
+        let pose = ViewPose {
+            x: self.car.x,
+            y: self.car.y,
+            yaw: self.car.yaw,
+            track_s: self.s,
+        };
+        // Rain streaks differ per frame but are reproducible per drive.
+        let noise_seed = self
+            .scenario
+            .world_seed
+            .wrapping_mul(0x9E37_79B9)
+            .wrapping_add(self.steps);
+        self.renderer.render(
+            &self.world,
+            pose,
+            &self.atmosphere,
+            noise_seed,
+            &mut self.frame,
+        );
+        &self.frame
+    }
+
+    /// What the expert would steer now (normalised, positive right).
+    pub fn expert_steer(&self) -> f64 {
+        pure_pursuit(
+            &self.world.track,
+            &self.car,
+            self.s,
+            &self.cfg.vehicle,
+            &self.cfg.expert,
+        )
+    }
+
+    /// Speed the built-in speed controller aims for: cruise speed, lower
+    /// ahead of curves so lateral acceleration stays bounded.
+    fn target_speed(&self) -> f64 {
+        let v = &self.cfg.vehicle;
+        let max_kappa = (0..=5)
+            .map(|k| self.world.track.curvature_at(self.s + k as f64 * 4.0).abs())
+            .fold(0.0, f64::max);
+        if max_kappa == 0.0 {
+            v.cruise_speed
+        } else {
+            v.cruise_speed.min((v.max_lateral_accel / max_kappa).sqrt())
+        }
+    }
+
+    /// Lane status of the current pose.
+    pub fn lane_status(&self) -> LaneStatus {
+        let track = &self.world.track;
+        let tc = &track.config;
+        let local = track.locate([self.car.x, self.car.y], Some(self.s), 30.0);
+        let (s, d) = local.map_or((self.s, f64::INFINITY), |l| (l.s, l.d));
+        let (_, road_yaw) = track.pose_at(s);
+        let mut heading = self.car.yaw - road_yaw;
+        heading = (heading + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+            - std::f64::consts::PI;
+        let lateral = d - tc.right_lane_offset();
+        let half_width = self.cfg.vehicle.width_m / 2.0;
+        LaneStatus {
+            s,
+            lateral_offset_m: lateral,
+            heading_error_deg: heading.to_degrees(),
+            lane_departure: lateral.abs() > tc.lane_width / 2.0,
+            curb_contact: d.abs() + half_width > tc.half_road(),
+        }
+    }
+
+    /// Applies normalised `steer` for one step (the speed is automatic).
+    pub fn step(&mut self, steer: f64) -> StepReport {
+        let target = self.target_speed();
+        let pedals = self.car.step(&self.cfg.vehicle, steer, target);
+        self.steps += 1;
+        let lane = self.lane_status();
+        if lane.lateral_offset_m.is_finite() {
+            self.s = lane.s;
+        }
+        let end_of_road = self.s > self.world.track.length() - 20.0;
+        StepReport {
+            pedals,
+            lane,
+            end_of_road,
+        }
+    }
+}
+
+/// One recorded frame's driving data.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Record {
+    pub frame: u32,
+    /// The expert's command: the training label.
+    pub steer: f64,
+    /// What the car executed (expert + injected noise).
+    pub executed_steer: f64,
+    pub noise_active: bool,
+    pub throttle: f64,
+    pub brake: f64,
+    pub speed: f64,
+    pub x: f64,
+    pub y: f64,
+    pub yaw_deg: f64,
+    pub lane: LaneStatus,
+}
+
+/// Drives `frames` steps with the expert (plus `noise`), calling `sink` with
+/// each frame before the step that follows it. Stops early at the road's end.
+pub fn record_expert<E>(
+    sim: &mut Simulator,
+    frames: u32,
+    noise: &NoiseConfig,
+    rng: &mut Rng,
+    mut sink: impl FnMut(&Frame, &Record) -> Result<(), E>,
+) -> Result<u32, E> {
+    let mut injector = NoiseInjector::new(noise.clone());
+    let mut pedals = Pedals::default();
+    for frame in 0..frames {
+        let lane = sim.lane_status();
+        let steer = sim.expert_steer();
+        let noise_value = injector.next(rng);
+        let executed = (steer + noise_value).clamp(-1.0, 1.0);
+        let car = *sim.car();
+        let record = Record {
+            frame,
+            steer,
+            executed_steer: executed,
+            noise_active: noise_value != 0.0,
+            throttle: pedals.throttle,
+            brake: pedals.brake,
+            speed: car.speed,
+            x: car.x,
+            y: car.y,
+            yaw_deg: car.yaw.to_degrees(),
+            lane,
+        };
+        sink(sim.observe(), &record)?;
+        let report = sim.step(executed);
+        pedals = report.pedals;
+        if report.end_of_road {
+            return Ok(frame + 1);
+        }
+    }
+    Ok(frames)
+}
+
+/// Arc lengths of the turns of a town, for placing test-episode starts.
+pub fn turn_starts(cfg: &SimConfig, world_seed: u64, track_length_m: f64) -> Vec<(f64, Turn)> {
+    let mut rng = Rng::new(world_seed);
+    Track::generate(&cfg.track, track_length_m, &mut rng).turns()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scenario(seed: u64, length: f64) -> Scenario {
+        Scenario {
+            world_seed: seed,
+            track_length_m: length,
+            start_s: 5.0,
+            start_offset_m: 0.0,
+            start_speed: 5.0,
+        }
+    }
+
+    #[test]
+    fn expert_completes_every_curve_of_a_long_track_in_its_lane() {
+        let mut sim = Simulator::new(
+            SimConfig::default(),
+            Weather::ClearNoon,
+            scenario(21, 3000.0),
+        );
+        let turns = sim.track().turns();
+        assert!(turns.len() >= 20, "{} turns", turns.len());
+        let mut max_offset: f64 = 0.0;
+        let mut right_steer = Vec::new();
+        let mut left_steer = Vec::new();
+        loop {
+            let steer = sim.expert_steer();
+            assert!((-1.0..=1.0).contains(&steer));
+            let s = sim.lane_status().s;
+            match sim.track().segments[sim.track().segment_index_at(s)].turn() {
+                Some(Turn::Right) => right_steer.push(steer),
+                Some(Turn::Left) => left_steer.push(steer),
+                None => {}
+            }
+            let report = sim.step(steer);
+            assert!(
+                !report.lane.lane_departure,
+                "left its lane at s {:.1}: {:?}",
+                report.lane.s, report.lane
+            );
+            assert!(
+                !report.lane.curb_contact,
+                "touched the curb at s {:.1}: {:?}",
+                report.lane.s, report.lane
+            );
+            max_offset = max_offset.max(report.lane.lateral_offset_m.abs());
+            if report.end_of_road {
+                break;
+            }
+        }
+        assert!(sim.lane_status().s > 2900.0);
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        assert!(
+            mean(&right_steer) > 0.05,
+            "right turns steer positive: {}",
+            mean(&right_steer)
+        );
+        assert!(
+            mean(&left_steer) < -0.05,
+            "left turns steer negative: {}",
+            mean(&left_steer)
+        );
+        assert!(max_offset < 1.0, "max offset {max_offset}");
+    }
+
+    #[test]
+    fn noise_pushes_the_car_off_centre_and_the_expert_recovers() {
+        let mut sim = Simulator::new(SimConfig::default(), Weather::ClearNoon, scenario(4, 800.0));
+        let noise = NoiseConfig {
+            start_probability: 0.1,
+            ..NoiseConfig::default()
+        };
+        let mut rng = Rng::new(1);
+        let mut records = Vec::new();
+        record_expert(&mut sim, 600, &noise, &mut rng, |_, r| {
+            records.push(*r);
+            Ok::<(), ()>(())
+        })
+        .unwrap();
+        assert!(records.iter().filter(|r| r.noise_active).count() > 50);
+        let max_offset = records
+            .iter()
+            .map(|r| r.lane.lateral_offset_m.abs())
+            .fold(0.0, f64::max);
+        assert!(max_offset > 0.3, "noise moves the car: {max_offset}");
+        assert!(records.iter().all(|r| !r.lane.lane_departure));
+        // While off centre the label steers back: against the offset.
+        let corrective = records
+            .iter()
+            .filter(|r| {
+                r.lane.lateral_offset_m.abs() > 0.25 && r.lane.heading_error_deg.abs() < 2.0
+            })
+            .filter(|r| sim.track().curvature_at(r.lane.s) == 0.0);
+        for r in corrective {
+            assert!(r.steer * r.lane.lateral_offset_m < 0.0, "{r:?}");
+        }
+    }
+}
