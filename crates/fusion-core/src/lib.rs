@@ -1,1 +1,3 @@
 //! Library of the pipeline.
+
+pub mod ops;
