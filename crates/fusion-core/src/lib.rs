@@ -1,3 +1,4 @@
 //! Library of the pipeline.
 
 pub mod ops;
+pub mod train;

@@ -1,0 +1,175 @@
+//! Safetensors files with metadata, written atomically.
+//!
+//! [`write_atomic`] writes `<path>.<pid>.tmp` in the target's folder, fsyncs it,
+//! renames it over `path` and fsyncs the folder, so a reader sees the old file or
+//! the new one, never half of one. Tensors are stored little-endian, f32 / f64 /
+//! u32 / u8; names are kept as given (a `BTreeMap` orders the header).
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use safetensors::tensor::TensorView;
+use safetensors::{Dtype, SafeTensors};
+
+use super::error::{Result, TrainError};
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+    move |source| TrainError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Writes `bytes` to `path` atomically (temp file in the same folder, fsync, rename).
+pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    let name = path.file_name().ok_or_else(|| TrainError::Format {
+        path: path.to_path_buf(),
+        msg: "not a file path".into(),
+    })?;
+    let mut tmp_name = name.to_os_string();
+    tmp_name.push(format!(".{}.tmp", std::process::id()));
+    let tmp = dir.join(tmp_name);
+    let result = (|| {
+        let mut f = File::create(&tmp).map_err(io_err(&tmp))?;
+        f.write_all(bytes).map_err(io_err(&tmp))?;
+        f.sync_all().map_err(io_err(&tmp))?;
+        drop(f);
+        std::fs::rename(&tmp, path).map_err(io_err(path))?;
+        // Make the rename itself durable (best effort where folders cannot be opened).
+        if let Ok(d) = File::open(&dir) {
+            let _ = d.sync_all();
+        }
+        Ok(())
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}
+
+fn to_st_dtype(dt: DType) -> Option<Dtype> {
+    Some(match dt {
+        DType::F32 => Dtype::F32,
+        DType::F64 => Dtype::F64,
+        DType::U32 => Dtype::U32,
+        DType::U8 => Dtype::U8,
+        _ => return None,
+    })
+}
+
+/// Little-endian bytes of a tensor.
+fn tensor_bytes(name: &str, t: &Tensor) -> Result<Vec<u8>> {
+    let flat = t.flatten_all()?;
+    Ok(match t.dtype() {
+        DType::F32 => flat
+            .to_vec1::<f32>()?
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect(),
+        DType::F64 => flat
+            .to_vec1::<f64>()?
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect(),
+        DType::U32 => flat
+            .to_vec1::<u32>()?
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect(),
+        DType::U8 => flat.to_vec1::<u8>()?,
+        dt => {
+            return Err(TrainError::Mismatch(format!(
+                "tensor {name}: dtype {dt:?} cannot be saved (f32, f64, u32, u8)"
+            )))
+        }
+    })
+}
+
+/// Serialises `tensors` and `metadata` to safetensors bytes.
+pub fn to_bytes(
+    tensors: &BTreeMap<String, Tensor>,
+    metadata: HashMap<String, String>,
+) -> Result<Vec<u8>> {
+    let mut raw = Vec::with_capacity(tensors.len());
+    for (name, t) in tensors {
+        let dt = to_st_dtype(t.dtype()).ok_or_else(|| {
+            TrainError::Mismatch(format!("tensor {name}: unsupported dtype {:?}", t.dtype()))
+        })?;
+        raw.push((name.clone(), dt, t.dims().to_vec(), tensor_bytes(name, t)?));
+    }
+    let mut views = Vec::with_capacity(raw.len());
+    for (name, dt, shape, bytes) in &raw {
+        let view = TensorView::new(*dt, shape.clone(), bytes)
+            .map_err(|e| TrainError::Mismatch(format!("tensor {name}: {e}")))?;
+        views.push((name.clone(), view));
+    }
+    let md = if metadata.is_empty() {
+        None
+    } else {
+        Some(metadata)
+    };
+    safetensors::serialize(views, md).map_err(|e| TrainError::Mismatch(e.to_string()))
+}
+
+/// Writes a safetensors file atomically.
+pub fn save(
+    path: &Path,
+    tensors: &BTreeMap<String, Tensor>,
+    metadata: HashMap<String, String>,
+) -> Result<()> {
+    write_bytes_atomic(path, &to_bytes(tensors, metadata)?)
+}
+
+/// Tensors and metadata of a safetensors file.
+pub struct Loaded {
+    pub tensors: BTreeMap<String, Tensor>,
+    pub metadata: HashMap<String, String>,
+}
+
+/// Reads a safetensors file; errors name the file.
+pub fn load(path: &Path, device: &Device) -> Result<Loaded> {
+    let bytes = std::fs::read(path).map_err(io_err(path))?;
+    let st_err = |source| TrainError::Safetensors {
+        path: path.to_path_buf(),
+        source,
+    };
+    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(st_err)?;
+    let metadata = header.metadata().clone().unwrap_or_default();
+    let st = SafeTensors::deserialize(&bytes).map_err(st_err)?;
+    let mut tensors = BTreeMap::new();
+    for (name, view) in st.tensors() {
+        let shape = view.shape().to_vec();
+        let data = view.data();
+        let t = match view.dtype() {
+            Dtype::F32 => Tensor::from_vec(le_vec(data, f32::from_le_bytes), shape, device)?,
+            Dtype::F64 => Tensor::from_vec(le_vec(data, f64::from_le_bytes), shape, device)?,
+            Dtype::U32 => Tensor::from_vec(le_vec(data, u32::from_le_bytes), shape, device)?,
+            Dtype::U8 => Tensor::from_vec(data.to_vec(), shape, device)?,
+            dt => {
+                return Err(TrainError::Format {
+                    path: path.to_path_buf(),
+                    msg: format!("tensor {name}: unsupported dtype {dt:?}"),
+                })
+            }
+        };
+        tensors.insert(name, t);
+    }
+    Ok(Loaded { tensors, metadata })
+}
+
+fn le_vec<T, const N: usize>(data: &[u8], f: fn([u8; N]) -> T) -> Vec<T> {
+    data.chunks_exact(N)
+        .map(|c| {
+            let mut a = [0u8; N];
+            a.copy_from_slice(c);
+            f(a)
+        })
+        .collect()
+}
