@@ -1,4 +1,5 @@
 //! Library of the pipeline.
 
+pub mod models;
 pub mod ops;
 pub mod train;

@@ -1,0 +1,286 @@
+//! Sensor-fusion control heads over the frozen producers' outputs (paper,
+//! section "Method", Figs. "fusion model", "sensor fusion architecture" and
+//! "weight multipliers"). Inputs: depth features `d` `[B, 5]` and segmentation
+//! embedding `e` `[B, 64]`; `F = concat(d, e)` `[B, 69]` (depth first). Output:
+//! steering `[B, 1]`.
+//!
+//! Modes (`mode` in TOML):
+//!
+//! - `conditional` (the paper's model): conditional net `F -> fc1 (69 -> H) -> ReLU
+//!   -> fc2 (H -> S) -> tanh = C`; control on `concat(F, C)`:
+//!   `(69 + S) -> 10 -> ReLU -> 1`. The paper gives neither H nor C's activation:
+//!   H defaults to 10 (= F4, the paper's control width); tanh keeps C bounded in
+//!   (-1, 1), on the scale of the multiplier variant's M_D, M_E, so C cannot
+//!   dominate F by magnitude (`cond_activation = "none"` for a linear C).
+//! - `multiplier` (the paper's interpretable variant): `M_D = tanh(lin 5 -> 1 (d))`,
+//!   `M_E = tanh(lin 64 -> 1 (e))` ("one fully connected layer followed by a tanh");
+//!   control on `concat(M_D * d, M_E * e)`: `69 -> 10 -> ReLU -> 1`.
+//! - `naive` (the ablation the paper argues fails): control on `F`: `69 -> 10 -> 1`.
+//! - `weighted-sum` (after Patel et al., IROS 2017): `p_d = ReLU(lin 5 -> P (d))`,
+//!   `p_e = ReLU(lin 64 -> P (e))`, gates `(w_d, w_e) = softmax(lin 2P -> 2
+//!   (concat(p_d, p_e)))`, fused `w_d * p_d + w_e * p_e` `[B, P]`, control
+//!   `P -> 10 -> ReLU -> 1`. Softmax makes the gates a convex combination (Patel
+//!   et al.'s gating network normalises its weights); the gate sees both
+//!   projections, so it can tell which sensor looks broken.
+//!
+//! The output is linear (no tanh), as the depth net's layer 12: steering targets
+//! lie in [-1, 1], Huber loss on a linear output has no vanishing gradient near
+//! the bounds, and evaluation clamps to [-1, 1].
+//!
+//! Auxiliary outputs for evaluation ([`FusionOutput`]): `multipliers` `[B, 2]`,
+//! columns (depth, embedding): M_D, M_E for `multiplier`, the gates for
+//! `weighted-sum`; `conditional` `[B, S]`: the vector C.
+
+use candle_core::{bail, Result, Tensor, D};
+use candle_nn::{linear, Linear, Module, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+/// Which fusion head.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FusionMode {
+    Conditional,
+    Multiplier,
+    Naive,
+    WeightedSum,
+}
+
+/// Activation of the conditional vector C.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CondActivation {
+    Tanh,
+    None,
+}
+
+/// Sizes of a fusion head. Keys that a mode does not use are ignored by it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FusionConfig {
+    pub mode: FusionMode,
+    /// Size of the depth feature vector (F3 = 5).
+    pub depth_dim: usize,
+    /// Size of the segmentation embedding (D = 64).
+    pub embedding_dim: usize,
+    /// Hidden width of the control layers (F4 = 10).
+    pub control_hidden: usize,
+    /// `conditional`: hidden width of the conditional net (H = 10).
+    pub cond_hidden: usize,
+    /// `conditional`: size S of the conditional vector C (the paper's S = 1).
+    pub cond_size: usize,
+    /// `conditional`: activation of C.
+    pub cond_activation: CondActivation,
+    /// `weighted-sum`: size P both sensors are projected to (16).
+    pub projection_dim: usize,
+}
+
+impl Default for FusionConfig {
+    fn default() -> Self {
+        Self {
+            mode: FusionMode::Conditional,
+            depth_dim: 5,
+            embedding_dim: 64,
+            control_hidden: 10,
+            cond_hidden: 10,
+            cond_size: 1,
+            cond_activation: CondActivation::Tanh,
+            projection_dim: 16,
+        }
+    }
+}
+
+/// Steering and what evaluation logs beside it.
+#[derive(Debug, Clone)]
+pub struct FusionOutput {
+    /// `[B, 1]` steering.
+    pub steer: Tensor,
+    /// `[B, 2]`, columns (depth, embedding): multipliers or gates.
+    pub multipliers: Option<Tensor>,
+    /// `[B, S]` conditional vector C (`conditional` mode).
+    pub conditional: Option<Tensor>,
+}
+
+/// Two-layer control: `in -> hidden -> ReLU -> 1` (paper layers 10-12).
+#[derive(Debug, Clone)]
+struct Control {
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl Control {
+    fn new(input: usize, hidden: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            fc1: linear(input, hidden, vb.pp("fc1"))?,
+            fc2: linear(hidden, 1, vb.pp("fc2"))?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let h = self.fc1.forward(x)?.relu()?; // [B, in] -> [B, 10]
+        self.fc2.forward(&h) // [B, 10] -> [B, 1]
+    }
+}
+
+#[derive(Debug, Clone)]
+enum Head {
+    Conditional {
+        fc1: Linear,
+        fc2: Linear,
+        activation: CondActivation,
+    },
+    Multiplier {
+        depth: Linear,
+        embedding: Linear,
+    },
+    Naive,
+    WeightedSum {
+        depth: Linear,
+        embedding: Linear,
+        gate: Linear,
+    },
+}
+
+/// A fusion head: one of [`FusionMode`] plus its control layers.
+#[derive(Debug, Clone)]
+pub struct FusionHead {
+    head: Head,
+    control: Control,
+    depth_dim: usize,
+    embedding_dim: usize,
+}
+
+impl FusionHead {
+    /// Builds the head. Tensor names: `control.fc{1,2}.*` always, plus
+    /// `conditional.fc{1,2}.*` (conditional), `multiplier.{depth,embedding}.*`
+    /// (multiplier), `project.{depth,embedding}.*` and `gate.*` (weighted-sum).
+    pub fn new(cfg: &FusionConfig, vb: VarBuilder) -> Result<Self> {
+        let sizes = [
+            ("depth_dim", cfg.depth_dim),
+            ("embedding_dim", cfg.embedding_dim),
+            ("control_hidden", cfg.control_hidden),
+            ("cond_hidden", cfg.cond_hidden),
+            ("cond_size", cfg.cond_size),
+            ("projection_dim", cfg.projection_dim),
+        ];
+        if let Some((name, _)) = sizes.iter().find(|(_, v)| *v == 0) {
+            bail!("fusion head: {name} must be positive")
+        }
+        let f = cfg.depth_dim + cfg.embedding_dim;
+        let (head, control_in) = match cfg.mode {
+            FusionMode::Conditional => {
+                let c = vb.pp("conditional");
+                let head = Head::Conditional {
+                    fc1: linear(f, cfg.cond_hidden, c.pp("fc1"))?,
+                    fc2: linear(cfg.cond_hidden, cfg.cond_size, c.pp("fc2"))?,
+                    activation: cfg.cond_activation,
+                };
+                (head, f + cfg.cond_size)
+            }
+            FusionMode::Multiplier => {
+                let m = vb.pp("multiplier");
+                let head = Head::Multiplier {
+                    depth: linear(cfg.depth_dim, 1, m.pp("depth"))?,
+                    embedding: linear(cfg.embedding_dim, 1, m.pp("embedding"))?,
+                };
+                (head, f)
+            }
+            FusionMode::Naive => (Head::Naive, f),
+            FusionMode::WeightedSum => {
+                let p = vb.pp("project");
+                let head = Head::WeightedSum {
+                    depth: linear(cfg.depth_dim, cfg.projection_dim, p.pp("depth"))?,
+                    embedding: linear(cfg.embedding_dim, cfg.projection_dim, p.pp("embedding"))?,
+                    gate: linear(2 * cfg.projection_dim, 2, vb.pp("gate"))?,
+                };
+                (head, cfg.projection_dim)
+            }
+        };
+        Ok(Self {
+            head,
+            control: Control::new(control_in, cfg.control_hidden, vb.pp("control"))?,
+            depth_dim: cfg.depth_dim,
+            embedding_dim: cfg.embedding_dim,
+        })
+    }
+
+    /// Steering only: `([B, 5], [B, 64]) -> [B, 1]`.
+    pub fn forward(&self, depth: &Tensor, embedding: &Tensor) -> Result<Tensor> {
+        Ok(self.forward_with_aux(depth, embedding)?.steer)
+    }
+
+    /// Steering plus multipliers / conditional vector.
+    pub fn forward_with_aux(&self, depth: &Tensor, embedding: &Tensor) -> Result<FusionOutput> {
+        let (b, nd) = depth.dims2()?;
+        let (be, ne) = embedding.dims2()?;
+        if nd != self.depth_dim || ne != self.embedding_dim || b != be {
+            bail!(
+                "fusion head: expected depth [B, {}] and embedding [B, {}], got {:?} and {:?}",
+                self.depth_dim,
+                self.embedding_dim,
+                depth.dims(),
+                embedding.dims()
+            )
+        }
+        match &self.head {
+            Head::Conditional {
+                fc1,
+                fc2,
+                activation,
+            } => {
+                let f = Tensor::cat(&[depth, embedding], 1)?; // [B, 5] ++ [B, 64] -> [B, 69]
+                let c = fc2.forward(&fc1.forward(&f)?.relu()?)?; // [B, 69] -> [B, 10] -> [B, S]
+                let c = match activation {
+                    CondActivation::Tanh => c.tanh()?,
+                    CondActivation::None => c,
+                };
+                let fc = Tensor::cat(&[&f, &c], 1)?; // -> [B, 69 + S]
+                Ok(FusionOutput {
+                    steer: self.control.forward(&fc)?,
+                    multipliers: None,
+                    conditional: Some(c),
+                })
+            }
+            Head::Multiplier {
+                depth: lin_d,
+                embedding: lin_e,
+            } => {
+                let m_d = lin_d.forward(depth)?.tanh()?; // [B, 5] -> [B, 1]
+                let m_e = lin_e.forward(embedding)?.tanh()?; // [B, 64] -> [B, 1]
+                let wd = depth.broadcast_mul(&m_d)?; // [B, 5]
+                let we = embedding.broadcast_mul(&m_e)?; // [B, 64]
+                let x = Tensor::cat(&[&wd, &we], 1)?; // -> [B, 69]
+                Ok(FusionOutput {
+                    steer: self.control.forward(&x)?,
+                    multipliers: Some(Tensor::cat(&[&m_d, &m_e], 1)?), // [B, 2]
+                    conditional: None,
+                })
+            }
+            Head::Naive => {
+                let f = Tensor::cat(&[depth, embedding], 1)?; // -> [B, 69]
+                Ok(FusionOutput {
+                    steer: self.control.forward(&f)?,
+                    multipliers: None,
+                    conditional: None,
+                })
+            }
+            Head::WeightedSum {
+                depth: lin_d,
+                embedding: lin_e,
+                gate,
+            } => {
+                let p_d = lin_d.forward(depth)?.relu()?; // [B, 5] -> [B, P]
+                let p_e = lin_e.forward(embedding)?.relu()?; // [B, 64] -> [B, P]
+                let g = gate.forward(&Tensor::cat(&[&p_d, &p_e], 1)?)?; // [B, 2P] -> [B, 2]
+                let g = candle_nn::ops::softmax_last_dim(&g)?;
+                let w_d = g.narrow(D::Minus1, 0, 1)?; // [B, 1]
+                let w_e = g.narrow(D::Minus1, 1, 1)?; // [B, 1]
+                let fused = (p_d.broadcast_mul(&w_d)? + p_e.broadcast_mul(&w_e)?)?; // [B, P]
+                Ok(FusionOutput {
+                    steer: self.control.forward(&fused)?,
+                    multipliers: Some(g),
+                    conditional: None,
+                })
+            }
+        }
+    }
+}

@@ -1,0 +1,252 @@
+//! Segmentation encoder-decoder without skip connections (paper, section
+//! "Method": RGB 128x128 -> latent semantic embedding D = 64 -> per-pixel class
+//! logits; after Larsen et al. ICML 2016). Only the encoder is used downstream
+//! (the fusion stage); the decoder gives the reconstructions the paper shows.
+//!
+//! ```text
+//! rgb [B, 3, 128, 128]
+//!  encoder.conv1  conv 3 -> 16,   k4 s2 p1, ReLU  -> [B, 16, 64, 64]
+//!  encoder.conv2  conv 16 -> 32,  k4 s2 p1, ReLU  -> [B, 32, 32, 32]
+//!  encoder.conv3  conv 32 -> 64,  k4 s2 p1, ReLU  -> [B, 64, 16, 16]
+//!  encoder.conv4  conv 64 -> 128, k4 s2 p1, ReLU  -> [B, 128, 8, 8]
+//!  flatten                                         -> [B, 8192]
+//!  encoder.fc     linear 8192 -> 64 (no activation) -> [B, 64]   embedding
+//!  decoder.fc     linear 64 -> 8192, ReLU, reshape  -> [B, 128, 8, 8]
+//!  decoder.deconv1  conv_transpose 128 -> 64, k4 s2 p1, ReLU -> [B, 64, 16, 16]
+//!  decoder.deconv2  conv_transpose 64 -> 32,  ReLU           -> [B, 32, 32, 32]
+//!  decoder.deconv3  conv_transpose 32 -> 16,  ReLU           -> [B, 16, 64, 64]
+//!  decoder.deconv4  conv_transpose 16 -> C (logits)          -> [B, C, 128, 128]
+//! ```
+//!
+//! The embedding is linear (no activation): it is a bottleneck the decoder must
+//! reconstruct from, and the fusion heads downstream see its full range and sign;
+//! a tanh or ReLU there would saturate or zero out half of it.
+//!
+//! Weight layouts are PyTorch's: conv `[out, in, k, k]`, transposed conv
+//! `[in, out, k, k]`, linear `[out, in]`; names follow `vb.pp(...)`, so a
+//! PyTorch module with attributes `encoder.conv1` ... loads the file strictly.
+
+use candle_core::{bail, Module, Result, Tensor};
+use candle_nn::{
+    conv2d, conv_transpose2d, linear, Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig,
+    Linear, VarBuilder,
+};
+use serde::{Deserialize, Serialize};
+
+/// Sizes of the segmentation net; the defaults are the paper's / DESIGN.md's.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SegNetConfig {
+    /// Input channels (RGB).
+    pub in_channels: usize,
+    /// Side of the square input image; divisible by 2^len(channels).
+    pub image_size: usize,
+    /// Output channels of the encoder convs (k4 s2 p1 each halves the side).
+    /// The decoder mirrors them.
+    pub channels: Vec<usize>,
+    /// D, the latent semantic embedding size.
+    pub embedding_dim: usize,
+    /// Number of remapped training classes (8 with the default label remap).
+    pub n_classes: usize,
+}
+
+impl Default for SegNetConfig {
+    fn default() -> Self {
+        Self {
+            in_channels: 3,
+            image_size: 128,
+            channels: vec![16, 32, 64, 128],
+            embedding_dim: 64,
+            n_classes: 8,
+        }
+    }
+}
+
+impl SegNetConfig {
+    /// Side of the encoder's last feature map (8 by default).
+    pub fn bottleneck_side(&self) -> Result<usize> {
+        let n = self.channels.len();
+        if n == 0 || n > 16 {
+            bail!("seg net: channels must list 1 to 16 conv layers, got {n}")
+        }
+        let div = 1usize << n;
+        if self.image_size == 0 || !self.image_size.is_multiple_of(div) {
+            bail!(
+                "seg net: image_size {} must be a positive multiple of 2^{n} = {div}",
+                self.image_size
+            )
+        }
+        Ok(self.image_size / div)
+    }
+
+    fn validate(&self) -> Result<usize> {
+        let side = self.bottleneck_side()?;
+        if self.in_channels == 0
+            || self.embedding_dim == 0
+            || self.n_classes == 0
+            || self.channels.contains(&0)
+        {
+            bail!("seg net: every size must be positive, got {self:?}")
+        }
+        Ok(side)
+    }
+}
+
+/// The encoder-decoder.
+#[derive(Debug, Clone)]
+pub struct SegNet {
+    convs: Vec<Conv2d>,
+    enc_fc: Linear,
+    dec_fc: Linear,
+    deconvs: Vec<ConvTranspose2d>,
+    /// `[C_last, side, side]` of the bottleneck feature map.
+    bottleneck: (usize, usize),
+    in_channels: usize,
+    image_size: usize,
+    embedding_dim: usize,
+}
+
+impl SegNet {
+    /// Builds the net; tensors `encoder.conv{1..4}.*`, `encoder.fc.*`,
+    /// `decoder.fc.*`, `decoder.deconv{1..4}.*`.
+    pub fn new(cfg: &SegNetConfig, vb: VarBuilder) -> Result<Self> {
+        let side = cfg.validate()?;
+        let conv_cfg = Conv2dConfig {
+            padding: 1,
+            stride: 2,
+            ..Default::default()
+        };
+        let deconv_cfg = ConvTranspose2dConfig {
+            padding: 1,
+            stride: 2,
+            ..Default::default()
+        };
+        let enc = vb.pp("encoder");
+        let dec = vb.pp("decoder");
+        let mut convs = Vec::with_capacity(cfg.channels.len());
+        let mut c_in = cfg.in_channels;
+        for (i, &c_out) in cfg.channels.iter().enumerate() {
+            convs.push(conv2d(
+                c_in,
+                c_out,
+                4,
+                conv_cfg,
+                enc.pp(format!("conv{}", i + 1)),
+            )?);
+            c_in = c_out;
+        }
+        let c_last = c_in;
+        let flat = c_last * side * side;
+        let enc_fc = linear(flat, cfg.embedding_dim, enc.pp("fc"))?;
+        let dec_fc = linear(cfg.embedding_dim, flat, dec.pp("fc"))?;
+        // Mirror: 128 -> 64 -> 32 -> 16 -> n_classes.
+        let mut outs: Vec<usize> = cfg.channels.iter().rev().skip(1).copied().collect();
+        outs.push(cfg.n_classes);
+        let mut deconvs = Vec::with_capacity(outs.len());
+        let mut c_in = c_last;
+        for (i, &c_out) in outs.iter().enumerate() {
+            deconvs.push(conv_transpose2d(
+                c_in,
+                c_out,
+                4,
+                deconv_cfg,
+                dec.pp(format!("deconv{}", i + 1)),
+            )?);
+            c_in = c_out;
+        }
+        Ok(Self {
+            convs,
+            enc_fc,
+            dec_fc,
+            deconvs,
+            bottleneck: (c_last, side),
+            in_channels: cfg.in_channels,
+            image_size: cfg.image_size,
+            embedding_dim: cfg.embedding_dim,
+        })
+    }
+
+    fn check_input(&self, x: &Tensor) -> Result<()> {
+        let (_, c, h, w) = x.dims4()?;
+        if c != self.in_channels || h != self.image_size || w != self.image_size {
+            bail!(
+                "seg net: expected input [B, {c0}, {s}, {s}], got {:?}",
+                x.dims(),
+                c0 = self.in_channels,
+                s = self.image_size
+            )
+        }
+        Ok(())
+    }
+
+    /// Encoder: `[B, 3, 128, 128] -> [B, 64]` latent semantic embedding.
+    pub fn encode(&self, x: &Tensor) -> Result<Tensor> {
+        self.check_input(x)?;
+        let mut x = x.clone();
+        for conv in &self.convs {
+            x = conv.forward(&x)?.relu()?; // [B, c, s, s] -> [B, 2c, s/2, s/2]
+        }
+        let x = x.flatten_from(1)?; // [B, 128, 8, 8] -> [B, 8192]
+        self.enc_fc.forward(&x) // [B, 8192] -> [B, 64]
+    }
+
+    /// Decoder: `[B, 64] -> [B, C, 128, 128]` class logits.
+    pub fn decode(&self, z: &Tensor) -> Result<Tensor> {
+        let (b, d) = z.dims2()?;
+        if d != self.embedding_dim {
+            bail!(
+                "seg net: expected embedding [B, {}], got {:?}",
+                self.embedding_dim,
+                z.dims()
+            )
+        }
+        let (c, s) = self.bottleneck;
+        let mut x = self.dec_fc.forward(z)?.relu()?; // [B, 64] -> [B, 8192]
+        x = x.reshape((b, c, s, s))?; // -> [B, 128, 8, 8]
+        let last = self.deconvs.len() - 1;
+        for (i, deconv) in self.deconvs.iter().enumerate() {
+            x = deconv.forward(&x)?; // [B, c, s, s] -> [B, c/2, 2s, 2s]
+            if i < last {
+                x = x.relu()?;
+            }
+        }
+        Ok(x) // [B, C, 128, 128]
+    }
+
+    /// Every layer's output in order (after its activation), for shape tests:
+    /// conv1..convN, flatten, embedding, decoder.fc, reshape, deconv1..deconvN.
+    pub fn trace(&self, x: &Tensor) -> Result<Vec<(String, Tensor)>> {
+        self.check_input(x)?;
+        let mut out = Vec::new();
+        let mut h = x.clone();
+        for (i, conv) in self.convs.iter().enumerate() {
+            h = conv.forward(&h)?.relu()?;
+            out.push((format!("conv{}", i + 1), h.clone()));
+        }
+        let f = h.flatten_from(1)?;
+        out.push(("flatten".into(), f.clone()));
+        let z = self.enc_fc.forward(&f)?;
+        out.push(("embedding".into(), z.clone()));
+        let (c, s) = self.bottleneck;
+        let d = self.dec_fc.forward(&z)?.relu()?;
+        out.push(("decoder.fc".into(), d.clone()));
+        let mut d = d.reshape((z.dim(0)?, c, s, s))?;
+        out.push(("reshape".into(), d.clone()));
+        let last = self.deconvs.len() - 1;
+        for (i, deconv) in self.deconvs.iter().enumerate() {
+            d = deconv.forward(&d)?;
+            if i < last {
+                d = d.relu()?;
+            }
+            out.push((format!("deconv{}", i + 1), d.clone()));
+        }
+        Ok(out)
+    }
+}
+
+impl Module for SegNet {
+    /// `[B, 3, 128, 128] -> [B, C, 128, 128]` logits.
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.decode(&self.encode(x)?)
+    }
+}

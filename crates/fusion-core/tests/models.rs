@@ -1,0 +1,585 @@
+//! Models and training primitives: layer shapes, tensor-name snapshots (the
+//! cross-stage / PyTorch contract), seeded init, gradient sanity, frozen
+//! producers and bit-identical resume from a checkpoint.
+
+use candle_core::{DType, Device, Module, Result, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use fusion_core::models::{
+    init_pytorch_default, DepthNet, DepthNetConfig, FusionConfig, FusionHead, FusionMode, SegNet,
+    SegNetConfig,
+};
+use fusion_core::train::{
+    huber, load_checkpoint, load_weights_strict, pixel_cross_entropy, save_checkpoint,
+    save_weights, AdamW, AdamWConfig, TrainingState,
+};
+use fusion_sim::Rng;
+
+const ALL_MODES: [FusionMode; 4] = [
+    FusionMode::Conditional,
+    FusionMode::Multiplier,
+    FusionMode::Naive,
+    FusionMode::WeightedSum,
+];
+
+/// Builds a model in a fresh `VarMap` and initialises it from `seed`.
+fn build<T>(seed: u64, f: impl FnOnce(VarBuilder) -> Result<T>) -> (VarMap, T) {
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    let model = f(vb).unwrap();
+    init_pytorch_default(&vm, &mut Rng::new(seed)).unwrap();
+    (vm, model)
+}
+
+fn randn(rng: &mut Rng, shape: &[usize], scale: f64) -> Tensor {
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| (rng.normal() * scale) as f32).collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+fn uniform(rng: &mut Rng, shape: &[usize], lo: f64, hi: f64) -> Tensor {
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| rng.range(lo, hi) as f32).collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+type NameList = Vec<(String, Vec<usize>)>;
+
+/// Sorted `(name, shape)` of every variable.
+fn names(vm: &VarMap) -> NameList {
+    let mut out: Vec<_> = vm
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.dims().to_vec()))
+        .collect();
+    out.sort();
+    out
+}
+
+fn literal(list: &[(&str, &[usize])]) -> NameList {
+    list.iter()
+        .map(|(n, s)| (n.to_string(), s.to_vec()))
+        .collect()
+}
+
+fn values(vm: &VarMap) -> Vec<(String, Vec<u32>)> {
+    let mut out: Vec<_> = vm
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| {
+            let bits = v
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+                .iter()
+                .map(|x| x.to_bits())
+                .collect();
+            (k.clone(), bits)
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+fn scalar(t: &Tensor) -> f32 {
+    t.to_scalar::<f32>().unwrap()
+}
+
+fn fusion_cfg(mode: FusionMode) -> FusionConfig {
+    FusionConfig {
+        mode,
+        ..Default::default()
+    }
+}
+
+// ---------------------------------------------------------------- shapes
+
+#[test]
+fn depth_net_layer_shapes_are_the_papers() {
+    let (_, net) = build(1, |vb| DepthNet::new(&DepthNetConfig::default(), vb));
+    let b = 3;
+    let x = uniform(&mut Rng::new(2), &[b, 1, 128, 128], 0.0, 1.0);
+    let trace = net.trace(&x).unwrap();
+    let got: Vec<(&str, Vec<usize>)> = trace.iter().map(|(n, t)| (*n, t.dims().to_vec())).collect();
+    let want: Vec<(&str, Vec<usize>)> = vec![
+        ("conv1", vec![b, 5, 62, 62]),
+        ("relu1", vec![b, 5, 62, 62]),
+        ("pool1", vec![b, 5, 31, 31]),
+        ("conv2", vec![b, 5, 14, 14]),
+        ("relu2", vec![b, 5, 14, 14]),
+        ("pool2", vec![b, 5, 7, 7]),
+        ("conv3", vec![b, 5, 2, 2]),
+        ("relu3", vec![b, 5, 2, 2]),
+        ("pool3", vec![b, 5, 1, 1]),
+        ("flatten", vec![b, 5]),
+        ("fc1", vec![b, 10]),
+        ("relu4", vec![b, 10]),
+        ("fc2", vec![b, 1]),
+    ];
+    assert_eq!(got, want);
+    assert_eq!(
+        DepthNetConfig::default().spatial_sizes().unwrap(),
+        vec![128, 62, 31, 14, 7, 2, 1]
+    );
+    let f = net.features(&x).unwrap();
+    assert_eq!(f.dims(), &[b, 5]);
+    let diff = (f - &trace[9].1).unwrap().abs().unwrap().max_all().unwrap();
+    assert_eq!(scalar(&diff), 0.0);
+    assert_eq!(net.forward(&x).unwrap().dims(), &[b, 1]);
+    // A wrong input size is an error, not a panic.
+    let bad = Tensor::zeros((1, 1, 64, 64), DType::F32, &Device::Cpu).unwrap();
+    assert!(net.features(&bad).is_err());
+}
+
+#[test]
+fn seg_net_layer_shapes() {
+    let cfg = SegNetConfig::default();
+    let (_, net) = build(1, |vb| SegNet::new(&cfg, vb));
+    let b = 2;
+    let x = uniform(&mut Rng::new(3), &[b, 3, 128, 128], 0.0, 1.0);
+    let got: Vec<(String, Vec<usize>)> = net
+        .trace(&x)
+        .unwrap()
+        .into_iter()
+        .map(|(n, t)| (n, t.dims().to_vec()))
+        .collect();
+    let want = literal(&[
+        ("conv1", &[b, 16, 64, 64]),
+        ("conv2", &[b, 32, 32, 32]),
+        ("conv3", &[b, 64, 16, 16]),
+        ("conv4", &[b, 128, 8, 8]),
+        ("flatten", &[b, 8192]),
+        ("embedding", &[b, 64]),
+        ("decoder.fc", &[b, 8192]),
+        ("reshape", &[b, 128, 8, 8]),
+        ("deconv1", &[b, 64, 16, 16]),
+        ("deconv2", &[b, 32, 32, 32]),
+        ("deconv3", &[b, 16, 64, 64]),
+        ("deconv4", &[b, 8, 128, 128]),
+    ]);
+    assert_eq!(got, want);
+    let z = net.encode(&x).unwrap();
+    assert_eq!(z.dims(), &[b, 64]);
+    assert_eq!(net.decode(&z).unwrap().dims(), &[b, 8, 128, 128]);
+    assert_eq!(net.forward(&x).unwrap().dims(), &[b, 8, 128, 128]);
+    let bad = Tensor::zeros((1, 1, 128, 128), DType::F32, &Device::Cpu).unwrap();
+    assert!(net.encode(&bad).is_err());
+}
+
+#[test]
+fn every_fusion_mode_gives_one_steering_value_and_bounded_multipliers() {
+    let b = 7;
+    let mut rng = Rng::new(4);
+    let d = randn(&mut rng, &[b, 5], 3.0);
+    let e = randn(&mut rng, &[b, 64], 3.0);
+    for mode in ALL_MODES {
+        let (_, head) = build(5, |vb| FusionHead::new(&fusion_cfg(mode), vb));
+        let out = head.forward_with_aux(&d, &e).unwrap();
+        assert_eq!(out.steer.dims(), &[b, 1], "{mode:?}");
+        assert_eq!(head.forward(&d, &e).unwrap().dims(), &[b, 1]);
+        match mode {
+            FusionMode::Multiplier | FusionMode::WeightedSum => {
+                let m = out.multipliers.expect("multipliers");
+                assert_eq!(m.dims(), &[b, 2], "{mode:?}");
+                for v in m.flatten_all().unwrap().to_vec1::<f32>().unwrap() {
+                    assert!(v > -1.0 && v < 1.0, "{mode:?}: {v}");
+                }
+                if mode == FusionMode::WeightedSum {
+                    // Softmax gates: each row sums to 1.
+                    for s in m.sum(1).unwrap().to_vec1::<f32>().unwrap() {
+                        assert!((s - 1.0).abs() < 1e-6);
+                    }
+                }
+                assert!(out.conditional.is_none());
+            }
+            FusionMode::Conditional => {
+                let c = out.conditional.expect("conditional vector");
+                assert_eq!(c.dims(), &[b, 1]);
+                for v in c.flatten_all().unwrap().to_vec1::<f32>().unwrap() {
+                    assert!(v > -1.0 && v < 1.0);
+                }
+                assert!(out.multipliers.is_none());
+            }
+            FusionMode::Naive => {
+                assert!(out.multipliers.is_none() && out.conditional.is_none())
+            }
+        }
+        // Mismatched inputs are an error.
+        assert!(head.forward(&e, &d).is_err());
+    }
+    let cfg = FusionConfig {
+        cond_size: 4,
+        ..Default::default()
+    };
+    let (_, head) = build(5, |vb| FusionHead::new(&cfg, vb));
+    let out = head.forward_with_aux(&d, &e).unwrap();
+    assert_eq!(out.conditional.unwrap().dims(), &[b, 4]);
+}
+
+// ---------------------------------------------------------------- names
+
+#[test]
+fn depth_net_tensor_names() {
+    let (vm, _) = build(1, |vb| DepthNet::new(&DepthNetConfig::default(), vb));
+    let want = literal(&[
+        ("control.fc1.bias", &[10]),
+        ("control.fc1.weight", &[10, 5]),
+        ("control.fc2.bias", &[1]),
+        ("control.fc2.weight", &[1, 10]),
+        ("perception.conv1.bias", &[5]),
+        ("perception.conv1.weight", &[5, 1, 5, 5]),
+        ("perception.conv2.bias", &[5]),
+        ("perception.conv2.weight", &[5, 5, 5, 5]),
+        ("perception.conv3.bias", &[5]),
+        ("perception.conv3.weight", &[5, 5, 5, 5]),
+    ]);
+    assert_eq!(names(&vm), want);
+}
+
+#[test]
+fn seg_net_tensor_names() {
+    let (vm, _) = build(1, |vb| SegNet::new(&SegNetConfig::default(), vb));
+    let want = literal(&[
+        ("decoder.deconv1.bias", &[64]),
+        ("decoder.deconv1.weight", &[128, 64, 4, 4]),
+        ("decoder.deconv2.bias", &[32]),
+        ("decoder.deconv2.weight", &[64, 32, 4, 4]),
+        ("decoder.deconv3.bias", &[16]),
+        ("decoder.deconv3.weight", &[32, 16, 4, 4]),
+        ("decoder.deconv4.bias", &[8]),
+        ("decoder.deconv4.weight", &[16, 8, 4, 4]),
+        ("decoder.fc.bias", &[8192]),
+        ("decoder.fc.weight", &[8192, 64]),
+        ("encoder.conv1.bias", &[16]),
+        ("encoder.conv1.weight", &[16, 3, 4, 4]),
+        ("encoder.conv2.bias", &[32]),
+        ("encoder.conv2.weight", &[32, 16, 4, 4]),
+        ("encoder.conv3.bias", &[64]),
+        ("encoder.conv3.weight", &[64, 32, 4, 4]),
+        ("encoder.conv4.bias", &[128]),
+        ("encoder.conv4.weight", &[128, 64, 4, 4]),
+        ("encoder.fc.bias", &[64]),
+        ("encoder.fc.weight", &[64, 8192]),
+    ]);
+    assert_eq!(names(&vm), want);
+}
+
+#[test]
+fn fusion_head_tensor_names() {
+    let control69: [(&str, &[usize]); 4] = [
+        ("control.fc1.bias", &[10]),
+        ("control.fc1.weight", &[10, 69]),
+        ("control.fc2.bias", &[1]),
+        ("control.fc2.weight", &[1, 10]),
+    ];
+    let cases: Vec<(FusionMode, NameList)> = vec![
+        (
+            FusionMode::Conditional,
+            literal(&[
+                ("conditional.fc1.bias", &[10]),
+                ("conditional.fc1.weight", &[10, 69]),
+                ("conditional.fc2.bias", &[1]),
+                ("conditional.fc2.weight", &[1, 10]),
+                ("control.fc1.bias", &[10]),
+                ("control.fc1.weight", &[10, 70]),
+                ("control.fc2.bias", &[1]),
+                ("control.fc2.weight", &[1, 10]),
+            ]),
+        ),
+        (
+            FusionMode::Multiplier,
+            literal(
+                &[
+                    &control69[..],
+                    &[
+                        ("multiplier.depth.bias", &[1]),
+                        ("multiplier.depth.weight", &[1, 5]),
+                        ("multiplier.embedding.bias", &[1]),
+                        ("multiplier.embedding.weight", &[1, 64]),
+                    ],
+                ]
+                .concat(),
+            ),
+        ),
+        (FusionMode::Naive, literal(&control69)),
+        (
+            FusionMode::WeightedSum,
+            literal(&[
+                ("control.fc1.bias", &[10]),
+                ("control.fc1.weight", &[10, 16]),
+                ("control.fc2.bias", &[1]),
+                ("control.fc2.weight", &[1, 10]),
+                ("gate.bias", &[2]),
+                ("gate.weight", &[2, 32]),
+                ("project.depth.bias", &[16]),
+                ("project.depth.weight", &[16, 5]),
+                ("project.embedding.bias", &[16]),
+                ("project.embedding.weight", &[16, 64]),
+            ]),
+        ),
+    ];
+    for (mode, want) in cases {
+        let (vm, _) = build(1, |vb| FusionHead::new(&fusion_cfg(mode), vb));
+        assert_eq!(names(&vm), want, "{mode:?}");
+    }
+}
+
+// ---------------------------------------------------------------- configs and init
+
+#[test]
+fn configs_parse_from_toml_strictly_with_paper_defaults() {
+    let d: DepthNetConfig = toml::from_str("").unwrap();
+    assert_eq!(d, DepthNetConfig::default());
+    assert_eq!(d.feature_dim().unwrap(), 5);
+    assert!(toml::from_str::<DepthNetConfig>("filters = [5, 5, 5]\nfiltres = 3").is_err());
+    let s: SegNetConfig = toml::from_str("n_classes = 13").unwrap();
+    assert_eq!((s.n_classes, s.embedding_dim), (13, 64));
+    assert!(toml::from_str::<SegNetConfig>("latent = 64").is_err());
+    let f: FusionConfig = toml::from_str("mode = \"weighted-sum\"\nprojection_dim = 8").unwrap();
+    assert_eq!(
+        (f.mode, f.projection_dim, f.cond_size),
+        (FusionMode::WeightedSum, 8, 1)
+    );
+    assert!(toml::from_str::<FusionConfig>("mode = \"concat\"").is_err());
+    assert!(toml::from_str::<FusionConfig>("size = 1").is_err());
+    // Round trip.
+    let text = toml::to_string(&FusionConfig::default()).unwrap();
+    assert_eq!(
+        toml::from_str::<FusionConfig>(&text).unwrap(),
+        FusionConfig::default()
+    );
+    // Impossible sizes are errors at construction.
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    let bad = SegNetConfig {
+        image_size: 100,
+        ..Default::default()
+    };
+    assert!(SegNet::new(&bad, vb.clone()).is_err());
+    let bad = DepthNetConfig {
+        image_size: 16,
+        ..Default::default()
+    };
+    assert!(DepthNet::new(&bad, vb).is_err());
+}
+
+#[test]
+fn init_is_seeded_and_has_pytorch_bounds() {
+    let (a, _) = build(9, |vb| DepthNet::new(&DepthNetConfig::default(), vb));
+    let (b, _) = build(9, |vb| DepthNet::new(&DepthNetConfig::default(), vb));
+    let (c, _) = build(10, |vb| DepthNet::new(&DepthNetConfig::default(), vb));
+    assert_eq!(values(&a), values(&b));
+    assert_ne!(values(&a), values(&c));
+    // conv1: fan_in = 1 * 5 * 5 = 25 -> bound 0.2.
+    let data = a.data().lock().unwrap();
+    let w = &data["perception.conv1.weight"];
+    let max = scalar(&w.abs().unwrap().max_all().unwrap());
+    assert!(max <= 0.2 && max > 0.15, "{max}");
+}
+
+// ---------------------------------------------------------------- training
+
+/// Noise images whose brightness sets the target, so the task is learnable.
+fn depth_batch(seed: u64, b: usize) -> (Tensor, Tensor) {
+    let mut rng = Rng::new(seed);
+    let level = uniform(&mut rng, &[b, 1, 1, 1], 0.1, 1.0);
+    let x = uniform(&mut rng, &[b, 1, 128, 128], 0.0, 1.0)
+        .broadcast_mul(&level)
+        .unwrap();
+    let y = ((level.reshape((b, 1)).unwrap() * 2.0).unwrap() - 1.1).unwrap();
+    (x, y)
+}
+
+#[test]
+fn adamw_reduces_the_depth_net_loss() {
+    let (vm, net) = build(21, |vb| DepthNet::new(&DepthNetConfig::default(), vb));
+    let (x, y) = depth_batch(22, 8);
+    let mut opt = AdamW::from_varmap(
+        &vm,
+        AdamWConfig {
+            lr: 1e-2,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let first = scalar(&huber(&net.forward(&x).unwrap(), &y).unwrap());
+    for _ in 0..30 {
+        let loss = huber(&net.forward(&x).unwrap(), &y).unwrap();
+        opt.backward_step(&loss).unwrap();
+    }
+    let last = scalar(&huber(&net.forward(&x).unwrap(), &y).unwrap());
+    assert!(last < 0.5 * first, "{first} -> {last}");
+}
+
+#[test]
+fn adamw_reduces_every_fusion_head_loss() {
+    let mut rng = Rng::new(30);
+    let b = 32;
+    let d = randn(&mut rng, &[b, 5], 1.0);
+    let e = randn(&mut rng, &[b, 64], 1.0);
+    let y = uniform(&mut rng, &[b, 1], -1.0, 1.0);
+    for mode in ALL_MODES {
+        let (vm, head) = build(31, |vb| FusionHead::new(&fusion_cfg(mode), vb));
+        let mut opt = AdamW::from_varmap(
+            &vm,
+            AdamWConfig {
+                lr: 1e-2,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let first = scalar(&huber(&head.forward(&d, &e).unwrap(), &y).unwrap());
+        for _ in 0..30 {
+            let loss = huber(&head.forward(&d, &e).unwrap(), &y).unwrap();
+            opt.backward_step(&loss).unwrap();
+        }
+        let last = scalar(&huber(&head.forward(&d, &e).unwrap(), &y).unwrap());
+        assert!(last < 0.7 * first, "{mode:?}: {first} -> {last}");
+    }
+}
+
+#[test]
+fn adamw_reduces_the_seg_net_cross_entropy() {
+    let (vm, net) = build(40, |vb| SegNet::new(&SegNetConfig::default(), vb));
+    let mut rng = Rng::new(41);
+    let x = uniform(&mut rng, &[2, 3, 128, 128], 0.0, 1.0);
+    // Targets: class by image quadrant, so the task is learnable.
+    let t: Vec<u8> = (0..2 * 128 * 128)
+        .map(|i| {
+            let (r, c) = ((i / 128) % 128, i % 128);
+            (2 * (r / 64) + c / 64) as u8
+        })
+        .collect();
+    let t = Tensor::from_vec(t, (2, 128, 128), &Device::Cpu).unwrap();
+    let mut opt = AdamW::from_varmap(&vm, AdamWConfig::default()).unwrap();
+    let first = scalar(&pixel_cross_entropy(&net.forward(&x).unwrap(), &t, None).unwrap());
+    for _ in 0..8 {
+        let loss = pixel_cross_entropy(&net.forward(&x).unwrap(), &t, None).unwrap();
+        opt.backward_step(&loss).unwrap();
+    }
+    let last = scalar(&pixel_cross_entropy(&net.forward(&x).unwrap(), &t, None).unwrap());
+    assert!(last < first, "{first} -> {last}");
+}
+
+#[test]
+fn frozen_producer_is_untouched_when_the_head_trains() {
+    let (depth_vm, depth) = build(50, |vb| DepthNet::new(&DepthNetConfig::default(), vb));
+    let (head_vm, head) = build(51, |vb| FusionHead::new(&FusionConfig::default(), vb));
+    let before = values(&depth_vm);
+    let (x, y) = depth_batch(52, 4);
+    let e = randn(&mut Rng::new(53), &[4, 64], 1.0);
+    let mut opt = AdamW::from_varmap(&head_vm, AdamWConfig::default()).unwrap();
+    let head_before = values(&head_vm);
+    for _ in 0..3 {
+        let f = depth.features(&x).unwrap().detach(); // frozen: no graph into the producer
+        let loss = huber(&head.forward(&f, &e).unwrap(), &y).unwrap();
+        let grads = loss.backward().unwrap();
+        for var in depth_vm.all_vars() {
+            assert!(grads.get(&var).is_none());
+        }
+        opt.step(&grads).unwrap();
+    }
+    assert_eq!(values(&depth_vm), before);
+    assert_ne!(values(&head_vm), head_before);
+}
+
+/// One "epoch" of a toy run: seeded shuffle of 8 samples, batches of 4.
+fn train_epoch(net: &DepthNet, opt: &mut AdamW, rng: &mut Rng, x: &Tensor, y: &Tensor) {
+    let mut idx: Vec<u32> = (0..8).collect();
+    rng.shuffle(&mut idx);
+    for chunk in idx.chunks(4) {
+        let i = Tensor::new(chunk, &Device::Cpu).unwrap();
+        let xb = x.index_select(&i, 0).unwrap();
+        let yb = y.index_select(&i, 0).unwrap();
+        let loss = huber(&net.forward(&xb).unwrap(), &yb).unwrap();
+        opt.backward_step(&loss).unwrap();
+    }
+}
+
+#[test]
+fn resume_from_checkpoint_is_bit_identical_to_not_stopping() {
+    let (x, y) = depth_batch(60, 8);
+    let cfg = AdamWConfig {
+        lr: 5e-3,
+        ..Default::default()
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("checkpoint.safetensors");
+
+    // Uninterrupted: 4 epochs.
+    let (vm_a, net_a) = build(61, |vb| DepthNet::new(&DepthNetConfig::default(), vb));
+    let mut opt_a = AdamW::from_varmap(&vm_a, cfg.clone()).unwrap();
+    let mut rng_a = Rng::new(62);
+    for _ in 0..4 {
+        train_epoch(&net_a, &mut opt_a, &mut rng_a, &x, &y);
+    }
+
+    // Interrupted after 2 epochs, resumed into a differently initialised model.
+    let (vm_b, net_b) = build(61, |vb| DepthNet::new(&DepthNetConfig::default(), vb));
+    let mut opt_b = AdamW::from_varmap(&vm_b, cfg.clone()).unwrap();
+    let mut rng_b = Rng::new(62);
+    for _ in 0..2 {
+        train_epoch(&net_b, &mut opt_b, &mut rng_b, &x, &y);
+    }
+    let state = TrainingState {
+        epoch: 2,
+        best_val_loss: Some(0.123_456_789_012_345_67),
+        rng_state: rng_b.state(),
+        metadata: serde_json::json!({"stage": "depth", "seed": 62}),
+    };
+    save_checkpoint(&ckpt, &vm_b, &opt_b, &state).unwrap();
+    drop((vm_b, net_b, opt_b));
+
+    let (vm_c, net_c) = build(999, |vb| DepthNet::new(&DepthNetConfig::default(), vb));
+    let mut opt_c = AdamW::from_varmap(&vm_c, AdamWConfig::default()).unwrap();
+    let loaded = load_checkpoint(&ckpt, &Device::Cpu).unwrap();
+    assert_eq!(loaded.state, state);
+    loaded.restore(&vm_c, &mut opt_c).unwrap();
+    assert_eq!(opt_c.config(), &cfg);
+    assert_eq!(opt_c.step_count(), 4);
+    let mut rng_c = loaded.rng();
+    for _ in loaded.state.epoch..4 {
+        train_epoch(&net_c, &mut opt_c, &mut rng_c, &x, &y);
+    }
+    assert_eq!(values(&vm_a), values(&vm_c));
+    assert_eq!(rng_a.state(), rng_c.state());
+    // No temp file is left behind.
+    let files: Vec<_> = std::fs::read_dir(dir.path()).unwrap().collect();
+    assert_eq!(files.len(), 1);
+}
+
+#[test]
+fn weight_files_load_strictly() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("depth.safetensors");
+    let (vm, _) = build(70, |vb| DepthNet::new(&DepthNetConfig::default(), vb));
+    save_weights(
+        &path,
+        &vm,
+        [("stage".to_string(), "depth".to_string())].into(),
+    )
+    .unwrap();
+    let (vm2, _) = build(71, |vb| DepthNet::new(&DepthNetConfig::default(), vb));
+    let meta = load_weights_strict(&path, &vm2).unwrap();
+    assert_eq!(meta["stage"], "depth");
+    assert_eq!(values(&vm), values(&vm2));
+    // The file reads with candle's own loader under the same names.
+    let st = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+    assert!(st.contains_key("perception.conv1.weight"));
+    // Weights of another model are refused, naming the file and the tensors.
+    let (vm3, _) = build(72, |vb| FusionHead::new(&FusionConfig::default(), vb));
+    let err = load_weights_strict(&path, &vm3).unwrap_err().to_string();
+    assert!(
+        err.contains("depth.safetensors") && err.contains("missing"),
+        "{err}"
+    );
+    // A checkpoint is not a weight file and vice versa.
+    assert!(load_checkpoint(&path, &Device::Cpu).is_err());
+    // Garbage is an error.
+    std::fs::write(&path, b"not safetensors").unwrap();
+    assert!(load_weights_strict(&path, &vm2).is_err());
+}
