@@ -1,1 +1,5 @@
 //! Library of the pipeline.
+
+pub mod models;
+pub mod ops;
+pub mod train;
