@@ -263,10 +263,11 @@ impl Renderer {
         }
 
         let offset = [cam_x as f32, cam_y as f32];
+        let sun = atmosphere.sun_direction();
         for (i, hit) in self.hits.iter().enumerate() {
             let [u, v] = self.rays[i];
             let d = basis.ray(u, v);
-            let rgb = shade(hit, d, [offset[0], offset[1], oz], atmosphere);
+            let rgb = shade(hit, d, [offset[0], offset[1], oz], atmosphere, sun);
             out.rgb[i * 3..i * 3 + 3].copy_from_slice(&rgb.map(to_u8));
             out.depth_m[i] = hit.t.min(MAX_DEPTH_M);
             out.class[i] = hit.class;
@@ -335,35 +336,41 @@ impl Renderer {
             if (dx * dx + dy * dy).sqrt() - radius as f32 > DRAW_DISTANCE_M {
                 continue;
             }
-            // Project the bounding corners to find the screen rectangle.
-            let (mut c0, mut c1, mut r0, mut r1) = (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
-            let mut behind = 0;
-            let mut straddles = false;
-            for c in solid.corners() {
-                let p = [
+            // Screen rectangle of the part of the bounding box in front of
+            // the near plane: its corners there, plus where its edges cross it.
+            let corners = solid.corners().map(|c| {
+                [
                     (c[0] - cam_x) as f32,
                     (c[1] - cam_y) as f32,
                     c[2] as f32 - oz,
-                ];
-                let z = dot(p, basis.forward);
-                if z <= NEAR_M {
-                    behind += 1;
-                    straddles = true;
-                    continue;
-                }
+                ]
+            });
+            let z = corners.map(|p| dot(p, basis.forward));
+            if z.iter().all(|&z| z <= NEAR_M) {
+                continue;
+            }
+            let (mut c0, mut c1, mut r0, mut r1) = (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
+            let mut include = |p: [f32; 3], z: f32| {
                 let col = f * dot(p, basis.right) / z + w / 2.0;
                 let row = f * dot(p, basis.down) / z + h / 2.0;
                 c0 = c0.min(col);
                 c1 = c1.max(col);
                 r0 = r0.min(row);
                 r1 = r1.max(row);
-            }
-            if behind == 8 {
-                continue;
-            }
-            if straddles {
-                // Part of it is behind the camera: its projection is unbounded.
-                (c0, c1, r0, r1) = (0.0, w - 1.0, 0.0, h - 1.0);
+            };
+            for i in 0..8 {
+                if z[i] > NEAR_M {
+                    include(corners[i], z[i]);
+                }
+                for bit in [1, 2, 4] {
+                    let j = i ^ bit;
+                    if j > i && (z[i] > NEAR_M) != (z[j] > NEAR_M) {
+                        let k = (NEAR_M - z[i]) / (z[j] - z[i]);
+                        let p =
+                            [0, 1, 2].map(|a| corners[i][a] + k * (corners[j][a] - corners[i][a]));
+                        include(p, NEAR_M);
+                    }
+                }
             }
             if c1 < 0.0 || r1 < 0.0 || c0 > w - 1.0 || r0 > h - 1.0 {
                 continue;
@@ -641,9 +648,16 @@ fn hash2(x: i32, y: i32) -> f32 {
 }
 
 /// Smooth value noise in [0, 1).
+/// `floor` without a libm call (baseline x86-64 has no rounding instruction).
+#[inline]
+fn floor_i32(x: f32) -> i32 {
+    let i = x as i32;
+    i - (x < i as f32) as i32
+}
+
 fn value_noise(x: f32, y: f32) -> f32 {
-    let (xf, yf) = (x.floor(), y.floor());
-    let (xi, yi) = (xf as i32, yf as i32);
+    let (xi, yi) = (floor_i32(x), floor_i32(y));
+    let (xf, yf) = (xi as f32, yi as f32);
     let (tx, ty) = (x - xf, y - yf);
     let (sx, sy) = (tx * tx * (3.0 - 2.0 * tx), ty * ty * (3.0 - 2.0 * ty));
     let a = hash2(xi, yi);
@@ -691,14 +705,18 @@ const FACADES: [Rgb; 6] = [
 const FOLIAGE: [Rgb; 3] = [[0.2, 0.38, 0.13], [0.27, 0.44, 0.16], [0.16, 0.31, 0.15]];
 
 /// Colour of the sky (and of what is reflected in wet surfaces) along unit direction `dn`.
-fn sky(dn: [f32; 3], a: &Atmosphere) -> Rgb {
+fn sky(dn: [f32; 3], a: &Atmosphere, sun: [f32; 3]) -> Rgb {
+    sky_with(dn, a, sun, true)
+}
+
+/// The sky, optionally without clouds (reflections are too blurred to show them).
+fn sky_with(dn: [f32; 3], a: &Atmosphere, sun: [f32; 3], clouds: bool) -> Rgb {
     let up = dn[2].max(0.0);
-    let mut c = mix(a.sky_horizon, a.sky_zenith, (up * 2.5).min(1.0).powf(0.7));
-    let sun = a.sun_direction();
+    let mut c = mix(a.sky_horizon, a.sky_zenith, (up * 2.5).min(1.0).sqrt());
     let cos_sun = dot(dn, sun).max(0.0);
     let glow = cos_sun.powi(8) * 0.45 + cos_sun.powi(256) * 2.0;
     c = add(c, mul(a.sun_colour, glow * (1.0 - 0.6 * a.cloudiness)));
-    if a.cloudiness > 0.0 && up > 0.01 {
+    if clouds && a.cloudiness > 0.0 && up > 0.01 {
         let (px, py) = (dn[0] / (up + 0.15) * 3.0, dn[1] / (up + 0.15) * 3.0);
         let n = value_noise(px, py) * 0.65 + value_noise(px * 2.7, py * 2.7) * 0.35;
         let cover = ((n - (1.0 - a.cloudiness)) * 3.0).clamp(0.0, 1.0);
@@ -707,10 +725,10 @@ fn sky(dn: [f32; 3], a: &Atmosphere) -> Rgb {
     c
 }
 
-fn shade(hit: &Hit, d: [f32; 3], origin: [f32; 3], a: &Atmosphere) -> Rgb {
+fn shade(hit: &Hit, d: [f32; 3], origin: [f32; 3], a: &Atmosphere, sun: [f32; 3]) -> Rgb {
     let dn = normalize(d);
     if hit.surface == Surface::Sky {
-        return mul(sky(dn, a), a.exposure);
+        return mul(sky(dn, a, sun), a.exposure);
     }
     let p = [
         origin[0] + hit.t * d[0],
@@ -753,7 +771,7 @@ fn shade(hit: &Hit, d: [f32; 3], origin: [f32; 3], a: &Atmosphere) -> Rgb {
                     && v.rem_euclid(3.2) > 1.0
                     && v.rem_euclid(3.2) < 2.4;
                 if in_window {
-                    let cell = hash2((u / 3.0).floor() as i32, (v / 3.2).floor() as i32);
+                    let cell = hash2(floor_i32(u / 3.0), floor_i32(v / 3.2));
                     if a.lit_windows && lit_windows && cell > 0.45 {
                         emissive = mul([1.0, 0.78, 0.42], 0.75);
                     }
@@ -779,7 +797,6 @@ fn shade(hit: &Hit, d: [f32; 3], origin: [f32; 3], a: &Atmosphere) -> Rgb {
         },
         Surface::Sky => unreachable!("handled above"),
     };
-    let sun = a.sun_direction();
     let lambert = dot(hit.normal, sun).max(0.0);
     // Sky light is weaker on vertical faces than on the ground.
     let sky_light = 0.75 + 0.25 * hit.normal[2].max(0.0);
@@ -793,7 +810,7 @@ fn shade(hit: &Hit, d: [f32; 3], origin: [f32; 3], a: &Atmosphere) -> Rgb {
         let puddle = ((value_noise(p[0] * 0.6, p[1] * 0.6) - 0.45) * 4.0).clamp(0.0, 1.0);
         let cos_view = (-dn[2]).clamp(0.0, 1.0);
         let fresnel = 0.05 + 0.95 * (1.0 - cos_view).powi(5);
-        let reflect = sky([dn[0], dn[1], -dn[2]], a);
+        let reflect = sky_with([dn[0], dn[1], -dn[2]], a, sun, false);
         let k = a.wetness * (0.35 + 0.65 * puddle) * (0.3 + 0.7 * fresnel);
         c = add(mul(c, 1.0 - 0.45 * a.wetness), mul(reflect, k * 1.3));
     }

@@ -85,7 +85,7 @@ impl Atmosphere {
                 rain,
                 visibility_m: 900.0,
                 haze_colour: [0.85, 0.5, 0.3],
-                exposure: 0.85,
+                exposure: 0.95,
                 lit_windows: true,
             }
         } else {
