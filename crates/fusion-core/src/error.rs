@@ -1,0 +1,120 @@
+//! The project's error type.
+//!
+//! Every variant names the file it is about, and its `Display` is one line
+//! (`<file>[ line N]: [field "<name>": ]<what is wrong>`), so a binary can print
+//! it as is and exit non-zero. Later stages add variants here.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The operating system refused a read, write, create or rename.
+    #[error("{}: {source}", .path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+
+    /// A file (or one line of it) is not well-formed JSON / TOML.
+    #[error("{}: {msg}", Loc(.path, *.line))]
+    Syntax {
+        path: PathBuf,
+        line: Option<usize>,
+        msg: String,
+    },
+
+    /// A field is missing, has the wrong type, or a value out of range.
+    #[error("{}: field \"{field}\": {msg}", Loc(.path, *.line))]
+    Field {
+        path: PathBuf,
+        line: Option<usize>,
+        field: String,
+        msg: String,
+    },
+
+    /// The file is well-formed but its content is inconsistent (counts,
+    /// duplicate ids, missing episode folders, ...).
+    #[error("{}: {msg}", Loc(.path, *.line))]
+    Invalid {
+        path: PathBuf,
+        line: Option<usize>,
+        msg: String,
+    },
+
+    /// An image that cannot be decoded or does not fit the dataset.
+    #[error("{}: {msg}", .path.display())]
+    Image { path: PathBuf, msg: String },
+
+    /// A dataset folder without `dataset.json`: the writer writes it last.
+    #[error("{}: incomplete dataset (no dataset.json): an interrupted write?", .path.display())]
+    IncompleteDataset { path: PathBuf },
+
+    /// An output path that exists already; writers never replace or delete.
+    #[error("{}: already exists; refusing to overwrite it (choose a new path or remove it yourself)", .path.display())]
+    AlreadyExists { path: PathBuf },
+}
+
+impl Error {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Error {
+        Error::Io {
+            path: path.into(),
+            source,
+        }
+    }
+
+    pub(crate) fn invalid(path: impl Into<PathBuf>, msg: impl Into<String>) -> Error {
+        Error::Invalid {
+            path: path.into(),
+            line: None,
+            msg: msg.into(),
+        }
+    }
+
+    pub(crate) fn field(
+        path: impl Into<PathBuf>,
+        line: Option<usize>,
+        field: impl Into<String>,
+        msg: impl Into<String>,
+    ) -> Error {
+        Error::Field {
+            path: path.into(),
+            line,
+            field: field.into(),
+            msg: msg.into(),
+        }
+    }
+
+    /// The file the error is about.
+    pub fn path(&self) -> &Path {
+        match self {
+            Error::Io { path, .. }
+            | Error::Syntax { path, .. }
+            | Error::Field { path, .. }
+            | Error::Invalid { path, .. }
+            | Error::Image { path, .. }
+            | Error::IncompleteDataset { path }
+            | Error::AlreadyExists { path } => path,
+        }
+    }
+}
+
+/// `path` or `path line N`.
+struct Loc<'a>(&'a Path, Option<usize>);
+
+impl fmt::Display for Loc<'_> {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self.1 {
+            Some(line) => write!(f, "{} line {line}", self.0.display()),
+            None => write!(f, "{}", self.0.display()),
+        }
+    }
+}
+
+/// Keeps a message to one line: serde and TOML messages may span several.
+pub(crate) fn one_line(msg: &str) -> String {
+    msg.split_whitespace().collect::<Vec<_>>().join(" ")
+}
