@@ -137,7 +137,7 @@ fn in_range(
     lo: f32,
     hi: f32,
 ) -> std::result::Result<(), (&'static str, String)> {
-    if v.is_nan() || (v.is_infinite() && hi.is_finite()) || (v.is_infinite() && v < 0.0) {
+    if !v.is_finite() {
         return Err((field, format!("{v} is not a valid {what} value")));
     }
     if v < lo || v > hi {
@@ -378,7 +378,16 @@ mod tests {
         );
         let line = GOOD.replace("7.5", "-Infinity");
         let e = parse(&line).unwrap_err().to_string();
-        assert!(e.contains("field \"speed\": -inf"), "{e}");
+        assert!(
+            e.contains("field \"speed\": -inf is not a valid speed value"),
+            "{e}"
+        );
+        let line = GOOD.replace("7.5", "1e300"); // finite in JSON, infinite as f32
+        let e = parse(&line).unwrap_err().to_string();
+        assert!(
+            e.contains("field \"speed\": inf is not a valid speed value"),
+            "{e}"
+        );
         // A token inside a string is not touched, so the line stays malformed.
         let e = parse(r#"{"frame": "NaN" x}"#).unwrap_err().to_string();
         assert!(e.contains("malformed JSON"), "{e}");
