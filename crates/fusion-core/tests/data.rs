@@ -343,7 +343,7 @@ fn wrong_size_png_is_named() {
     assert_eq!(
         e,
         format!(
-            "{}: expected 16x12 (dataset.json camera), found 8x8",
+            "{}: expected 16x12, found 8x8 (the camera size in dataset.json)",
             png.display()
         )
     );

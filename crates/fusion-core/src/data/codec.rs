@@ -117,7 +117,7 @@ pub fn decode_png(bytes: &[u8], width: u32, height: u32, path: &Path) -> Result<
     let (w, h) = decoder.dimensions();
     if (w, h) != (width, height) {
         return Err(image_err(format!(
-            "expected {width}x{height} (dataset.json camera), found {w}x{h}"
+            "expected {width}x{height}, found {w}x{h} (the camera size in dataset.json)"
         )));
     }
     let color = decoder.color_type();
