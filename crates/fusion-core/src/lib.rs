@@ -1,5 +1,16 @@
-//! Library of the pipeline.
+//! Library of the pipeline: everything that is not argv parsing.
+//!
+//! - [`data`]: the on-disk dataset format every stage reads (`docs/dataset-format.md`)
+//!   and the label remap tables.
+//! - [`models`]: the segmentation net, the depth control net and the fusion heads.
+//! - [`ops`]: candle custom ops of the project's own (max-pool with a correct backward).
+//! - [`train`]: optimiser, losses, checkpoints, sensor-failure injection.
+//! - [`error`]: the project's error type; every message is one line naming the file.
 
+pub mod data;
+pub mod error;
 pub mod models;
 pub mod ops;
 pub mod train;
+
+pub use error::{Error, Result};
