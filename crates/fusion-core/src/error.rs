@@ -115,6 +115,6 @@ impl fmt::Display for Loc<'_> {
 }
 
 /// Keeps a message to one line: serde and TOML messages may span several.
-pub(crate) fn one_line(msg: &str) -> String {
+pub fn one_line(msg: &str) -> String {
     msg.split_whitespace().collect::<Vec<_>>().join(" ")
 }

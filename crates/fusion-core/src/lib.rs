@@ -1,5 +1,6 @@
 //! Library of the pipeline: everything that is not argv parsing.
 //!
+//! - [`config`]: strict TOML loading of each stage's configuration.
 //! - [`data`]: the on-disk dataset format every stage reads (`docs/dataset-format.md`)
 //!   and the label remap tables.
 //! - [`models`]: the segmentation net, the depth control net and the fusion heads.
@@ -7,6 +8,7 @@
 //! - [`train`]: optimiser, losses, checkpoints, sensor-failure injection.
 //! - [`error`]: the project's error type; every message is one line naming the file.
 
+pub mod config;
 pub mod data;
 pub mod error;
 pub mod models;

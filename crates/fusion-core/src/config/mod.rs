@@ -1,0 +1,62 @@
+//! Stage configurations: one strict serde type per stage, read from TOML.
+//!
+//! Every config type uses `deny_unknown_fields`, so a misspelt key is an
+//! error naming the file and line rather than a silently ignored setting.
+//! Relative paths inside a config are taken relative to the current
+//! directory (the repository root in the README's commands).
+
+pub mod datagen;
+
+use std::path::Path;
+
+use serde::de::DeserializeOwned;
+
+use crate::error::{one_line, Error, Result};
+
+/// Parses TOML `text` into `T`; `path` names the file in errors.
+pub fn parse_toml<T: DeserializeOwned>(text: &str, path: &Path) -> Result<T> {
+    toml::from_str(text).map_err(|e| Error::Syntax {
+        path: path.into(),
+        line: e
+            .span()
+            .map(|s| 1 + text[..s.start.min(text.len())].matches('\n').count()),
+        msg: one_line(e.message()),
+    })
+}
+
+/// Reads and parses the TOML file at `path`.
+pub fn load_toml<T: DeserializeOwned>(path: impl AsRef<Path>) -> Result<T> {
+    let path = path.as_ref();
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    parse_toml(&text, path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    #[allow(dead_code)]
+    struct Demo {
+        seed: u64,
+        name: String,
+    }
+
+    #[test]
+    fn unknown_key_names_file_line_and_key() {
+        let err = parse_toml::<Demo>("seed = 1\nname = \"a\"\nsede = 2\n", Path::new("x.toml"))
+            .unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.starts_with("x.toml line 3: "), "{msg}");
+        assert!(msg.contains("sede"), "{msg}");
+        assert!(!msg.contains('\n'));
+    }
+
+    #[test]
+    fn wrong_type_names_the_line() {
+        let err =
+            parse_toml::<Demo>("seed = \"one\"\nname = \"a\"\n", Path::new("y.toml")).unwrap_err();
+        assert!(err.to_string().starts_with("y.toml line 1: "), "{err}");
+    }
+}
