@@ -5,6 +5,7 @@
 //!   and the label remap tables.
 //! - [`models`]: the segmentation net, the depth control net and the fusion heads.
 //! - [`ops`]: candle custom ops of the project's own (max-pool with a correct backward).
+//! - [`stages`]: one `run` per pipeline stage (datagen, ...).
 //! - [`train`]: optimiser, losses, checkpoints, sensor-failure injection.
 //! - [`error`]: the project's error type; every message is one line naming the file.
 
@@ -13,6 +14,7 @@ pub mod data;
 pub mod error;
 pub mod models;
 pub mod ops;
+pub mod stages;
 pub mod train;
 
 pub use error::{Error, Result};

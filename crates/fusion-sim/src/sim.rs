@@ -28,11 +28,11 @@ pub struct SimConfig {
 impl SimConfig {
     pub fn validate(&self) -> Result<(), String> {
         let c = &self.camera;
-        if c.width == 0 || c.height == 0 {
-            return Err(format!(
-                "camera.width and camera.height must be positive, got {}x{}",
-                c.width, c.height
-            ));
+        if c.width == 0 {
+            return Err("camera.width must be positive, got 0".into());
+        }
+        if c.height == 0 {
+            return Err("camera.height must be positive, got 0".into());
         }
         if !(c.fov_deg > 1.0 && c.fov_deg < 179.0) {
             return Err(format!(

@@ -13,14 +13,46 @@ use serde::de::DeserializeOwned;
 
 use crate::error::{one_line, Error, Result};
 
-/// Parses TOML `text` into `T`; `path` names the file in errors.
+/// Parses TOML `text` into `T`; `path` names the file in errors, with the
+/// line and, where the error points at a `key = value` line, the dotted key.
 pub fn parse_toml<T: DeserializeOwned>(text: &str, path: &Path) -> Result<T> {
-    toml::from_str(text).map_err(|e| Error::Syntax {
-        path: path.into(),
-        line: e
-            .span()
-            .map(|s| 1 + text[..s.start.min(text.len())].matches('\n').count()),
-        msg: one_line(e.message()),
+    toml::from_str(text).map_err(|e| {
+        let offset = e.span().map(|s| s.start.min(text.len()));
+        let line = offset.map(|o| 1 + text[..o].matches('\n').count());
+        let msg = one_line(e.message());
+        match offset.and_then(|o| key_at(text, o)) {
+            Some(field) => Error::Field {
+                path: path.into(),
+                line,
+                field,
+                msg,
+            },
+            None => Error::Syntax {
+                path: path.into(),
+                line,
+                msg,
+            },
+        }
+    })
+}
+
+/// The dotted key of the `key = value` line holding byte `offset`, with the
+/// nearest `[table]` header above it as prefix.
+fn key_at(text: &str, offset: usize) -> Option<String> {
+    let start = text[..offset].rfind('\n').map_or(0, |i| i + 1);
+    let line = text[start..].lines().next()?;
+    let key = line.split_once('=')?.0.trim().trim_matches('"');
+    if key.is_empty() || key.starts_with(['[', '#']) {
+        return None;
+    }
+    let table = text[..start].lines().rev().find_map(|l| {
+        let l = l.trim();
+        l.starts_with('[')
+            .then(|| l.trim_matches(['[', ']']).trim().to_string())
+    });
+    Some(match table {
+        Some(t) => format!("{t}.{key}"),
+        None => key.to_string(),
     })
 }
 
@@ -48,15 +80,36 @@ mod tests {
         let err = parse_toml::<Demo>("seed = 1\nname = \"a\"\nsede = 2\n", Path::new("x.toml"))
             .unwrap_err();
         let msg = err.to_string();
-        assert!(msg.starts_with("x.toml line 3: "), "{msg}");
-        assert!(msg.contains("sede"), "{msg}");
+        assert!(msg.starts_with("x.toml line 3: field \"sede\": "), "{msg}");
         assert!(!msg.contains('\n'));
     }
 
     #[test]
-    fn wrong_type_names_the_line() {
+    fn wrong_type_names_line_and_key() {
         let err =
             parse_toml::<Demo>("seed = \"one\"\nname = \"a\"\n", Path::new("y.toml")).unwrap_err();
-        assert!(err.to_string().starts_with("y.toml line 1: "), "{err}");
+        assert!(
+            err.to_string()
+                .starts_with("y.toml line 1: field \"seed\": "),
+            "{err}"
+        );
+    }
+
+    #[derive(Debug, serde::Deserialize)]
+    #[serde(deny_unknown_fields)]
+    #[allow(dead_code)]
+    struct Nested {
+        inner: Demo,
+    }
+
+    #[test]
+    fn keys_in_tables_are_dotted() {
+        let text = "[inner]\nseed = -1\nname = \"a\"\n";
+        let err = parse_toml::<Nested>(text, Path::new("z.toml")).unwrap_err();
+        assert!(
+            err.to_string()
+                .starts_with("z.toml line 2: field \"inner.seed\": "),
+            "{err}"
+        );
     }
 }

@@ -140,13 +140,31 @@ impl DatasetSpec {
 }
 
 /// One entry of `dataset.json`'s `episodes` list.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EpisodeInfo {
     /// Folder name under `episodes/`, `[A-Za-z0-9_-]+`, e.g. `"0003"`.
     pub id: String,
     /// Number of frames (= lines of its `measurements.jsonl`), at least 1.
     pub frames: u32,
+    /// Simulator recordings only: how to re-create the drive, so `evaluate`
+    /// can drive a model from the same start in closed loop. Absent in CARLA
+    /// recordings.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scenario: Option<EpisodeScenario>,
+}
+
+/// Where a simulated episode started and which turn it was recorded for.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodeScenario {
+    /// Town seed, start arc length, offset and speed (fusion-sim's `Scenario`).
+    pub start: fusion_sim::Scenario,
+    /// Test episodes: the turn the episode is about, and the arc length where it begins.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub turn: Option<fusion_sim::track::Turn>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub turn_start_s: Option<f64>,
 }
 
 /// The whole of `dataset.json`.

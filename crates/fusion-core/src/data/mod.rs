@@ -22,12 +22,16 @@ pub mod codec;
 pub mod info;
 mod json;
 pub mod measurements;
+pub mod palette;
 pub mod reader;
 pub mod remap;
 pub mod writer;
 
 pub use codec::{decode_depth, decode_semantic, encode_depth, encode_semantic, ImageKind};
-pub use info::{DatasetInfo, DatasetSpec, EpisodeInfo, WeatherRef, DATASET_JSON, FORMAT_VERSION};
+pub use info::{
+    DatasetInfo, DatasetSpec, EpisodeInfo, EpisodeScenario, WeatherRef, DATASET_JSON,
+    FORMAT_VERSION,
+};
 pub use measurements::{Measurement, Pose, MEASUREMENTS_JSONL};
 pub use reader::{Dataset, Episode, SampleId};
 pub use remap::LabelRemap;

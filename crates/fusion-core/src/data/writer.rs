@@ -248,6 +248,7 @@ impl EpisodeWriter {
         Ok(EpisodeInfo {
             id: self.id,
             frames: self.frames,
+            scenario: None,
         })
     }
 }

@@ -1,0 +1,297 @@
+//! `datagen` through its binary: determinism, replay, labels, bad input.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use fusion_core::data::Dataset;
+use fusion_sim::expert::NoiseConfig;
+use fusion_sim::{record_expert, Rng, SimConfig, Simulator};
+
+const TINY: &str = r#"
+seed = 5
+output = "OUT"
+[train]
+weather = "ClearNoon"
+episodes = 2
+frames_per_episode = 8
+[test]
+weathers = ["ClearNoon", "MidRainSunset"]
+episodes = 2
+frames_per_episode = 70
+"#;
+
+fn workspace_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../..")
+        .canonicalize()
+        .unwrap()
+}
+
+fn datagen(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_datagen"))
+        .args(args)
+        .current_dir(workspace_root())
+        .output()
+        .unwrap()
+}
+
+/// Writes `text` (with OUT replaced by `out`) as a config in `dir`.
+fn write_config(dir: &Path, name: &str, text: &str, out: &Path) -> PathBuf {
+    let path = dir.join(name);
+    std::fs::write(&path, text.replace("OUT", out.to_str().unwrap())).unwrap();
+    path
+}
+
+/// Relative path -> bytes of every file under `root`.
+fn tree(root: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
+    let mut out = BTreeMap::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(dir) = stack.pop() {
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                stack.push(path);
+            } else {
+                out.insert(
+                    path.strip_prefix(root).unwrap().to_path_buf(),
+                    std::fs::read(&path).unwrap(),
+                );
+            }
+        }
+    }
+    out
+}
+
+/// The error a failed run printed: one line, non-zero exit.
+fn one_line_error(out: &Output) -> String {
+    assert!(!out.status.success(), "expected failure, got success");
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(
+        stderr.trim_end().lines().count(),
+        1,
+        "not one line: {stderr}"
+    );
+    assert!(stderr.starts_with("error: "), "{stderr}");
+    stderr
+}
+
+#[test]
+fn same_config_gives_byte_identical_datasets_that_replay_and_label_turns() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+    for out in [&a, &b] {
+        let cfg = write_config(tmp.path(), "tiny.toml", TINY, out);
+        let run = datagen(&["--config", cfg.to_str().unwrap()]);
+        assert!(
+            run.status.success(),
+            "{}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+    }
+    let (ta, tb) = (tree(&a), tree(&b));
+    assert_eq!(ta.keys().collect::<Vec<_>>(), tb.keys().collect::<Vec<_>>());
+    assert!(ta == tb, "two runs of one config differ");
+    assert!(ta.contains_key(Path::new("datagen.json")));
+
+    // Every written frame is what the simulator renders from the recorded scenario.
+    let sim_cfg = SimConfig::default();
+    for dir in ["train", "test-ClearNoon", "test-MidRainSunset"] {
+        let ds = Dataset::open(a.join(dir)).unwrap();
+        let weather = ds.info().spec.weather;
+        for (e, ep) in ds.episodes().iter().enumerate() {
+            let info = &ds.info().episodes[e];
+            let scenario = info
+                .scenario
+                .clone()
+                .expect("simulator episodes record their scenario");
+            let mut sim = Simulator::new(sim_cfg.clone(), weather, scenario.start);
+            let noise = if dir == "train" {
+                NoiseConfig::default()
+            } else {
+                NoiseConfig::off()
+            };
+            // The noise seed is not recorded, so replay test (noise-free) episodes exactly
+            // and check the first frame of training episodes (before any noise acts).
+            let frames = if dir == "train" { 1 } else { ep.len() as u32 };
+            let mut rng = Rng::new(0);
+            let mut i = 0;
+            record_expert(&mut sim, frames, &noise, &mut rng, |frame, record| {
+                assert_eq!(
+                    ds.load_rgb(e, i).unwrap(),
+                    frame.rgb,
+                    "{dir} ep {e} frame {i} rgb"
+                );
+                assert_eq!(
+                    ds.load_semantic(e, i).unwrap(),
+                    frame.tags(ds.tag_set()),
+                    "{dir} ep {e} frame {i}"
+                );
+                let depth = ds.load_depth(e, i).unwrap();
+                for (got, want) in depth.iter().zip(&frame.depth_m) {
+                    assert!((got - want).abs() <= 1e-3, "depth {got} vs {want}");
+                }
+                let m = &ep.measurements()[i];
+                assert!((m.steer as f64 - record.steer).abs() < 1e-6);
+                i += 1;
+                Ok::<(), ()>(())
+            })
+            .unwrap();
+        }
+    }
+
+    // Test labels: in [-1, 1]; CARLA's sign convention, positive = right.
+    let ds = Dataset::open(a.join("test-ClearNoon")).unwrap();
+    for (e, ep) in ds.episodes().iter().enumerate() {
+        let turn = ds.info().episodes[e]
+            .scenario
+            .as_ref()
+            .unwrap()
+            .turn
+            .expect("test episodes are about a turn");
+        let steers: Vec<f32> = ep.measurements().iter().map(|m| m.steer).collect();
+        assert!(steers.iter().all(|s| (-1.0..=1.0).contains(s)));
+        let peak = steers
+            .iter()
+            .cloned()
+            .max_by(|a, b| a.abs().total_cmp(&b.abs()))
+            .unwrap();
+        match turn {
+            fusion_sim::track::Turn::Right => assert!(peak > 0.1, "right turn, peak steer {peak}"),
+            fusion_sim::track::Turn::Left => assert!(peak < -0.1, "left turn, peak steer {peak}"),
+        }
+    }
+}
+
+#[test]
+fn committed_fixtures_regenerate_byte_identical() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("ci");
+    let run = datagen(&[
+        "--config",
+        "configs/ci/datagen.toml",
+        "--output",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let fresh = tree(&out);
+    let committed = tree(&workspace_root().join("fixtures/ci"));
+    let missing: Vec<_> = fresh
+        .keys()
+        .filter(|k| !committed.contains_key(*k))
+        .collect();
+    assert!(
+        missing.is_empty(),
+        "fixtures/ci lacks {missing:?}: regenerate it (fixtures/README.md)"
+    );
+    for (path, bytes) in &fresh {
+        assert!(
+            &committed[path] == bytes,
+            "fixtures/ci/{} differs: regenerate it (fixtures/README.md)",
+            path.display()
+        );
+    }
+}
+
+#[test]
+fn bad_configs_fail_with_one_line_naming_file_and_field() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("never");
+    let cases = [
+        ("unknown-key.toml", TINY.replace("[test]", "[test]\nlead_in = 3.0"), "lead_in"),
+        ("unknown-weather.toml", TINY.replace("\"MidRainSunset\"", "\"SunnyRain\""), "SunnyRain"),
+        ("zero.toml", TINY.replace("episodes = 2\nframes_per_episode = 8", "episodes = 0\nframes_per_episode = 8"), "train.episodes"),
+        ("negative.toml", TINY.replace("frames_per_episode = 70", "frames_per_episode = -70"), "test.frames_per_episode"),
+        (
+            "zero-camera.toml",
+            format!("{TINY}\n[sim.camera]\nwidth = 0\nheight = 128\nfov_deg = 90.0\n[sim.camera.mount]\nx = 2.0\ny = 0.0\nz = 1.4\npitch_deg = -15.0\nyaw_deg = 0.0\nroll_deg = 0.0\n"),
+            "sim.camera.width",
+        ),
+    ];
+    for (name, text, field) in cases {
+        let cfg = write_config(tmp.path(), name, &text, &out);
+        let err = one_line_error(&datagen(&["--config", cfg.to_str().unwrap()]));
+        assert!(err.contains(name), "{name}: {err}");
+        assert!(err.contains(field), "{name}: {err}");
+        assert!(!out.exists(), "{name}: wrote output");
+    }
+}
+
+#[test]
+fn an_existing_output_is_refused_and_left_untouched() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("data");
+    std::fs::create_dir(&out).unwrap();
+    std::fs::write(out.join("precious.txt"), "keep me").unwrap();
+    let cfg = write_config(tmp.path(), "tiny.toml", TINY, &out);
+    let err = one_line_error(&datagen(&["--config", cfg.to_str().unwrap()]));
+    assert!(
+        err.contains(out.to_str().unwrap()) && err.contains("already exists"),
+        "{err}"
+    );
+    let left = tree(&out);
+    assert_eq!(left.len(), 1);
+    assert_eq!(left[Path::new("precious.txt")], b"keep me");
+}
+
+#[test]
+fn verify_reports_corrupt_png_and_truncated_measurements() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("d");
+    let cfg = write_config(tmp.path(), "tiny.toml", TINY, &out);
+    assert!(datagen(&["--config", cfg.to_str().unwrap()])
+        .status
+        .success());
+    let train = out.join("train");
+    let ok = datagen(&["--verify", train.to_str().unwrap()]);
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+
+    let png = train.join("episodes/0001/depth/000003.png");
+    std::fs::write(&png, b"\x89PNG\r\n\x1a\nnot really").unwrap();
+    let err = one_line_error(&datagen(&["--verify", train.to_str().unwrap()]));
+    assert!(err.contains("episodes/0001/depth/000003.png"), "{err}");
+
+    let test = out.join("test-ClearNoon");
+    let jsonl = test.join("episodes/0000/measurements.jsonl");
+    let text = std::fs::read_to_string(&jsonl).unwrap();
+    let cut = text.len() - 40;
+    std::fs::write(&jsonl, &text[..cut]).unwrap();
+    let err = one_line_error(&datagen(&["--verify", test.to_str().unwrap()]));
+    assert!(err.contains("measurements.jsonl line"), "{err}");
+}
+
+#[test]
+fn reuse_skips_a_current_output_and_refuses_a_stale_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("d");
+    let cfg = write_config(tmp.path(), "tiny.toml", TINY, &out);
+    assert!(datagen(&["--config", cfg.to_str().unwrap(), "--reuse"])
+        .status
+        .success());
+    let before = tree(&out);
+    let again = datagen(&["--config", cfg.to_str().unwrap(), "--reuse"]);
+    assert!(again.status.success());
+    assert!(String::from_utf8_lossy(&again.stdout).contains("up to date"));
+    assert!(tree(&out) == before);
+    let changed = write_config(
+        tmp.path(),
+        "changed.toml",
+        &TINY.replace("seed = 5", "seed = 6"),
+        &out,
+    );
+    let err = one_line_error(&datagen(&[
+        "--config",
+        changed.to_str().unwrap(),
+        "--reuse",
+    ]));
+    assert!(err.contains("different datagen config"), "{err}");
+    assert!(tree(&out) == before);
+}

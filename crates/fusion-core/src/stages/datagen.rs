@@ -1,0 +1,531 @@
+//! Stage 0: record datasets with the built-in simulator.
+//!
+//! Writes `<output>/train/` (expert drives with steering noise, in the
+//! training weather) and one `<output>/test-<Weather>/` per test weather
+//! (noise-free drives starting `lead_in_m` before a left or right turn; the
+//! same drives in every weather, so only the appearance differs). Episodes
+//! are recorded in parallel, each atomically; `datagen.json`, written last,
+//! marks the output complete. Same config => byte-identical output.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use fusion_sim::expert::NoiseConfig;
+use fusion_sim::render::{Renderer, ViewPose};
+use fusion_sim::sim::turn_starts;
+use fusion_sim::track::Turn;
+use fusion_sim::weather::Atmosphere;
+use fusion_sim::{record_expert, Frame, Record, Rng, Scenario, Simulator, Weather};
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::config::datagen::DatagenConfig;
+use crate::data::palette::{depth_gray, tag_colour};
+use crate::data::{DatasetSpec, DatasetWriter, EpisodeInfo, EpisodeScenario, Measurement, Pose};
+use crate::error::{Error, Result};
+
+/// Name of the completion marker and provenance record in the output folder.
+pub const DATAGEN_JSON: &str = "datagen.json";
+
+/// Random streams, so that train and test draws never overlap.
+const TRAIN_STREAM: u64 = 0x7472_6169_6e00_0000;
+const TEST_STREAM: u64 = 0x7465_7374_0000_0000;
+
+/// One episode to record.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodePlan {
+    pub id: String,
+    pub scenario: EpisodeScenario,
+    pub frames: u32,
+    pub noise: NoiseConfig,
+    pub noise_seed: u64,
+}
+
+/// One dataset folder to write.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DatasetPlan {
+    pub dir: PathBuf,
+    pub weather: Weather,
+    pub episodes: Vec<EpisodePlan>,
+}
+
+impl DatasetPlan {
+    pub fn frames(&self) -> u64 {
+        self.episodes.iter().map(|e| e.frames as u64).sum()
+    }
+}
+
+fn drive_length(cfg: &DatagenConfig, frames: u32) -> f64 {
+    frames as f64 * cfg.sim.vehicle.cruise_speed * cfg.sim.vehicle.dt_s
+}
+
+/// Training drives: a new town each, starting anywhere near the road's start.
+fn plan_train(cfg: &DatagenConfig) -> DatasetPlan {
+    let t = &cfg.train;
+    let episodes = (0..t.episodes)
+        .map(|i| {
+            let mut rng = Rng::derive(cfg.seed ^ TRAIN_STREAM, i as u64);
+            let start_s = rng.range(5.0, 60.0);
+            let start = Scenario {
+                world_seed: rng.next_u64(),
+                track_length_m: start_s + drive_length(cfg, t.frames_per_episode) + 120.0,
+                start_s,
+                start_offset_m: rng.range(-t.start_offset_max_m, t.start_offset_max_m),
+                start_speed: cfg.sim.vehicle.cruise_speed * rng.range(0.6, 1.0),
+            };
+            EpisodePlan {
+                id: format!("{i:04}"),
+                scenario: EpisodeScenario {
+                    start,
+                    turn: None,
+                    turn_start_s: None,
+                },
+                frames: t.frames_per_episode,
+                noise: t.noise.clone(),
+                noise_seed: rng.next_u64(),
+            }
+        })
+        .collect();
+    DatasetPlan {
+        dir: cfg.train_dir(),
+        weather: t.weather,
+        episodes,
+    }
+}
+
+/// Test drives: alternately a left and a right turn, each in its own town.
+fn plan_test_episodes(cfg: &DatagenConfig) -> Vec<EpisodePlan> {
+    let t = &cfg.test;
+    (0..t.episodes)
+        .map(|i| {
+            let want = if i % 2 == 0 { Turn::Left } else { Turn::Right };
+            let mut rng = Rng::derive(cfg.seed ^ TEST_STREAM, i as u64);
+            // The first turn of a town goes either way; the second goes back.
+            // Redraw the town in the rare case neither fits the lead-in.
+            loop {
+                let world_seed = rng.next_u64();
+                let length = t.lead_in_m + 400.0 + drive_length(cfg, t.frames_per_episode);
+                let turn = turn_starts(&cfg.sim, world_seed, length)
+                    .into_iter()
+                    .find(|&(s, dir)| dir == want && s >= t.lead_in_m + 5.0);
+                if let Some((turn_s, _)) = turn {
+                    let start_s = turn_s - t.lead_in_m;
+                    let start = Scenario {
+                        world_seed,
+                        track_length_m: length,
+                        start_s,
+                        start_offset_m: 0.0,
+                        start_speed: cfg.sim.vehicle.cruise_speed,
+                    };
+                    return EpisodePlan {
+                        id: format!("{i:04}"),
+                        scenario: EpisodeScenario {
+                            start,
+                            turn: Some(want),
+                            turn_start_s: Some(turn_s),
+                        },
+                        frames: t.frames_per_episode,
+                        noise: NoiseConfig::off(),
+                        noise_seed: 0,
+                    };
+                }
+            }
+        })
+        .collect()
+}
+
+/// Every dataset `cfg` asks for, in writing order.
+pub fn plan(cfg: &DatagenConfig) -> Vec<DatasetPlan> {
+    let test_episodes = plan_test_episodes(cfg);
+    let mut plans = vec![plan_train(cfg)];
+    for &weather in &cfg.test.weathers {
+        plans.push(DatasetPlan {
+            dir: cfg.test_dir(weather),
+            weather,
+            episodes: test_episodes.clone(),
+        });
+    }
+    plans
+}
+
+fn measurement(record: &Record, weather: Weather) -> Measurement {
+    let mut m = Measurement::new(
+        record.frame,
+        record.steer as f32,
+        record.throttle as f32,
+        record.brake as f32,
+        record.speed as f32,
+        weather,
+        Pose {
+            x: record.x as f32,
+            y: record.y as f32,
+            z: 0.0,
+            yaw_deg: record.yaw_deg as f32,
+        },
+    );
+    m.lateral_offset_m = Some(record.lane.lateral_offset_m as f32);
+    m.heading_error_deg = Some(record.lane.heading_error_deg as f32);
+    m.executed_steer = Some(record.executed_steer as f32);
+    m.noise_active = Some(record.noise_active);
+    m
+}
+
+fn record_episode(
+    cfg: &DatagenConfig,
+    writer: &DatasetWriter,
+    weather: Weather,
+    ep: &EpisodePlan,
+    progress: &ProgressBar,
+) -> Result<EpisodeInfo> {
+    let mut out = writer.episode(&ep.id)?;
+    let mut sim = Simulator::new(cfg.sim.clone(), weather, ep.scenario.start);
+    let mut rng = Rng::new(ep.noise_seed);
+    record_expert(&mut sim, ep.frames, &ep.noise, &mut rng, |frame, record| {
+        progress.inc(1);
+        out.write_frame(frame, &measurement(record, weather))
+    })?;
+    let mut info = out.finish()?;
+    info.scenario = Some(ep.scenario.clone());
+    Ok(info)
+}
+
+/// What a finished run wrote.
+#[derive(Debug, Clone, Serialize)]
+pub struct DatasetSummary {
+    pub dir: PathBuf,
+    pub weather: Weather,
+    pub episodes: usize,
+    pub frames: u64,
+}
+
+#[derive(Debug, Clone)]
+pub struct Outcome {
+    pub datasets: Vec<DatasetSummary>,
+    pub seconds: f64,
+}
+
+/// The config that made a dataset, as recorded in it. The output folder is
+/// left out: it says where the data went, not what it is, and leaving it out
+/// lets a regenerated copy elsewhere be byte-identical.
+fn provenance(cfg: &DatagenConfig, config_path: &Path) -> serde_json::Value {
+    let mut config = serde_json::to_value(cfg).expect("config serialises");
+    if let Some(map) = config.as_object_mut() {
+        map.remove("output");
+    }
+    serde_json::json!({ "config_file": config_path.display().to_string(), "config": config })
+}
+
+fn progress_bar(total: u64, show: bool) -> ProgressBar {
+    if !show {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{msg:>22} [{bar:30}] {pos}/{len} frames  {per_sec}  eta {eta}",
+        )
+        .expect("static template")
+        .progress_chars("=> "),
+    );
+    bar
+}
+
+/// The `source` recorded in `dataset.json`.
+pub fn source_name() -> String {
+    format!("fusion-sim {}", env!("CARGO_PKG_VERSION"))
+}
+
+/// Records every dataset of `cfg`. Refuses if `cfg.output` exists.
+pub fn run(cfg: &DatagenConfig, config_path: &Path, show_progress: bool) -> Result<Outcome> {
+    let started = Instant::now();
+    if cfg.output.symlink_metadata().is_ok() {
+        return Err(Error::AlreadyExists {
+            path: cfg.output.clone(),
+        });
+    }
+    let plans = plan(cfg);
+    let total: u64 = plans.iter().map(DatasetPlan::frames).sum();
+    let bar = progress_bar(total, show_progress);
+    let generator = provenance(cfg, config_path);
+    let mut datasets = Vec::new();
+    for plan in &plans {
+        bar.set_message(
+            plan.dir
+                .file_name()
+                .map_or(String::new(), |n| n.to_string_lossy().into_owned()),
+        );
+        let mut spec = DatasetSpec::new(&source_name(), cfg.tag_set, cfg.sim.camera, plan.weather);
+        spec.max_steer_deg = cfg.sim.vehicle.max_steer_deg as f32;
+        spec.frames_per_second = (1.0 / cfg.sim.vehicle.dt_s).round() as u32;
+        spec.seed = Some(cfg.seed);
+        spec.generator = Some(generator.clone());
+        let writer = DatasetWriter::create(&plan.dir, spec)?;
+        let episodes = plan
+            .episodes
+            .par_iter()
+            .map(|ep| record_episode(cfg, &writer, plan.weather, ep, &bar))
+            .collect::<Result<Vec<_>>>()?;
+        let info = writer.finish(episodes)?;
+        datasets.push(DatasetSummary {
+            dir: plan.dir.clone(),
+            weather: plan.weather,
+            episodes: info.episode_count(),
+            frames: info.frame_count(),
+        });
+    }
+    bar.finish_and_clear();
+    let record = serde_json::json!({
+        "generator": source_name(),
+        "provenance": provenance(cfg, config_path),
+        "datasets": datasets.iter().map(|d| serde_json::json!({
+            "dir": d.dir.file_name().map(|n| n.to_string_lossy().into_owned()),
+            "weather": d.weather,
+            "episodes": d.episodes,
+            "frames": d.frames,
+        })).collect::<Vec<_>>(),
+    });
+    let json = serde_json::to_string_pretty(&record).expect("datagen record serialises");
+    write_atomically(&cfg.output.join(DATAGEN_JSON), json.as_bytes())?;
+    Ok(Outcome {
+        datasets,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// Whether `cfg.output` already holds a complete datagen output made from
+/// this same configuration (so a pipeline may skip the stage). `Ok(false)`
+/// when there is no output; an error when there is one that is incomplete or
+/// was made from a different configuration.
+pub fn is_current(cfg: &DatagenConfig) -> Result<bool> {
+    if cfg.output.symlink_metadata().is_err() {
+        return Ok(false);
+    }
+    let record_path = cfg.output.join(DATAGEN_JSON);
+    let text = match std::fs::read_to_string(&record_path) {
+        Ok(text) => text,
+        Err(_) => {
+            return Err(Error::invalid(
+                &cfg.output,
+                format!("exists but has no {DATAGEN_JSON}: an interrupted datagen run? remove it and run again"),
+            ))
+        }
+    };
+    let record: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Syntax {
+        path: record_path.clone(),
+        line: Some(e.line()),
+        msg: e.to_string(),
+    })?;
+    let wanted = provenance(cfg, Path::new(""))["config"].clone();
+    if record["provenance"]["config"] != wanted {
+        return Err(Error::invalid(
+            &cfg.output,
+            "exists but was made from a different datagen config; remove it, or choose another output",
+        ));
+    }
+    Ok(true)
+}
+
+/// Writes `bytes` to `path` through a temporary file in the same folder.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
+    let name = path
+        .file_name()
+        .map_or_else(|| "out".into(), |n| n.to_string_lossy().into_owned());
+    let tmp = path.with_file_name(format!(".{name}.partial"));
+    std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+// ------------------------------------------------------------ preview
+
+/// Columns of the contact sheet.
+const PREVIEW_COLUMNS: usize = 4;
+/// Pixel scale of the contact sheet.
+const PREVIEW_SCALE: u32 = 2;
+
+/// Writes a contact sheet PNG: one column per test drive (at the turn
+/// entry), rows ClearNoon RGB, MidRainSunset RGB, depth (CARLA's
+/// logarithmic view) and semantics (CARLA's palette). Depth and semantics
+/// are shared by both weathers: they are the same pixels.
+pub fn preview(cfg: &DatagenConfig, path: &Path) -> Result<()> {
+    let cam = cfg.sim.camera;
+    let (w, h) = (cam.width, cam.height);
+    let episodes = plan_test_episodes(&DatagenConfig {
+        test: crate::config::datagen::TestSetConfig {
+            episodes: PREVIEW_COLUMNS as u32,
+            ..cfg.test.clone()
+        },
+        ..cfg.clone()
+    });
+    let weathers = [Weather::ClearNoon, Weather::MidRainSunset];
+    let rows = weathers.len() as u32 + 2;
+    let gap = 2;
+    let sheet_w = PREVIEW_COLUMNS as u32 * (w + gap) - gap;
+    let sheet_h = rows * (h + gap) - gap;
+    let mut sheet = image::RgbImage::from_pixel(sheet_w, sheet_h, image::Rgb([255, 255, 255]));
+    for (col, ep) in episodes.iter().enumerate() {
+        // Drive the expert up to the turn entry, then look.
+        let mut sim = Simulator::new(cfg.sim.clone(), Weather::ClearNoon, ep.scenario.start);
+        let steps = (cfg.test.lead_in_m * 0.8
+            / (cfg.sim.vehicle.cruise_speed * cfg.sim.vehicle.dt_s)) as u32;
+        for _ in 0..steps {
+            let steer = sim.expert_steer();
+            sim.step(steer);
+        }
+        let car = *sim.car();
+        let pose = ViewPose {
+            x: car.x,
+            y: car.y,
+            yaw: car.yaw,
+            track_s: sim.lane_status().s,
+        };
+        let mut renderer = Renderer::new(cam);
+        let mut frame = Frame::new(w, h);
+        let x0 = col as u32 * (w + gap);
+        for (row, &weather) in weathers.iter().enumerate() {
+            renderer.render(
+                sim.world(),
+                pose,
+                &Atmosphere::of(weather),
+                col as u64,
+                &mut frame,
+            );
+            let y0 = row as u32 * (h + gap);
+            for (i, px) in frame.rgb.chunks_exact(3).enumerate() {
+                let (x, y) = (i as u32 % w, i as u32 / w);
+                sheet.put_pixel(x0 + x, y0 + y, image::Rgb([px[0], px[1], px[2]]));
+            }
+        }
+        let tags = frame.tags(cfg.tag_set);
+        for (i, (&depth, &tag)) in frame.depth_m.iter().zip(&tags).enumerate() {
+            let (x, y) = (i as u32 % w, i as u32 / w);
+            let g = depth_gray(depth);
+            sheet.put_pixel(x0 + x, 2 * (h + gap) + y, image::Rgb([g, g, g]));
+            sheet.put_pixel(
+                x0 + x,
+                3 * (h + gap) + y,
+                image::Rgb(tag_colour(cfg.tag_set, tag)),
+            );
+        }
+    }
+    let big = image::imageops::resize(
+        &sheet,
+        sheet_w * PREVIEW_SCALE,
+        sheet_h * PREVIEW_SCALE,
+        image::imageops::FilterType::Nearest,
+    );
+    let mut png = Vec::new();
+    big.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .map_err(|e| Error::Image {
+            path: path.into(),
+            msg: e.to_string(),
+        })?;
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+    }
+    write_atomically(path, &png)
+}
+
+// ------------------------------------------------------------ benchmark
+
+/// Figures of [`bench`].
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchReport {
+    pub frames: u32,
+    pub threads: usize,
+    /// Simulate + render RGB, depth and semantics, one thread.
+    pub render_fps_one_thread: f64,
+    /// The same on every rayon thread.
+    pub render_fps_all_threads: f64,
+    /// Full datagen (render + encode three PNGs + measurements + rename), all threads.
+    pub write_fps: f64,
+    /// Paper-scale datagen (8000 training + 2 x 3000 test frames) at `write_fps`, seconds.
+    pub paper_scale_estimate_s: f64,
+}
+
+fn render_frames(cfg: &DatagenConfig, ep: &EpisodePlan, frames: u32) -> u32 {
+    let mut sim = Simulator::new(cfg.sim.clone(), Weather::MidRainSunset, ep.scenario.start);
+    let mut checksum = 0u32;
+    for _ in 0..frames {
+        checksum = checksum.wrapping_add(sim.observe().rgb[0] as u32);
+        let steer = sim.expert_steer();
+        if sim.step(steer).end_of_road {
+            sim.reset(ep.scenario.start);
+        }
+    }
+    checksum
+}
+
+/// Measures rendering and writing speed on `cfg`'s scenes. Writes into
+/// `scratch` (which must not exist) and leaves it there for the caller to remove.
+pub fn bench(cfg: &DatagenConfig, frames: u32, scratch: &Path) -> Result<BenchReport> {
+    let threads = rayon::current_num_threads();
+    let plan = plan_train(cfg);
+    let ep = &plan.episodes[0];
+    // Warm up caches and the allocator.
+    render_frames(cfg, ep, 20);
+
+    let t = Instant::now();
+    std::hint::black_box(render_frames(cfg, ep, frames));
+    let one = frames as f64 / t.elapsed().as_secs_f64();
+
+    let per_thread = frames.div_ceil(threads as u32);
+    let t = Instant::now();
+    let sums: Vec<u32> = (0..threads)
+        .into_par_iter()
+        .map(|_| render_frames(cfg, ep, per_thread))
+        .collect();
+    std::hint::black_box(sums);
+    let all = (per_thread * threads as u32) as f64 / t.elapsed().as_secs_f64();
+
+    // A real datagen run of about `frames` frames.
+    let episodes = (threads as u32 * 4).max(1);
+    let mut write_cfg = cfg.clone();
+    write_cfg.output = scratch.to_path_buf();
+    write_cfg.train.episodes = episodes;
+    write_cfg.train.frames_per_episode = frames.div_ceil(episodes);
+    write_cfg.test.episodes = 1;
+    write_cfg.test.frames_per_episode = 1;
+    write_cfg.test.weathers = vec![Weather::ClearNoon];
+    let t = Instant::now();
+    let outcome = run(&write_cfg, Path::new("bench"), false)?;
+    let written: u64 = outcome.datasets.iter().map(|d| d.frames).sum();
+    let write_fps = written as f64 / t.elapsed().as_secs_f64();
+    Ok(BenchReport {
+        frames,
+        threads,
+        render_fps_one_thread: one,
+        render_fps_all_threads: all,
+        write_fps,
+        paper_scale_estimate_s: 14_000.0 / write_fps,
+    })
+}
+
+// ------------------------------------------------------------ verify
+
+/// What [`verify`] checked.
+#[derive(Debug, Clone, Serialize)]
+pub struct VerifyReport {
+    pub episodes: usize,
+    pub frames: u64,
+    pub weather: Weather,
+}
+
+/// Opens the dataset at `path` and decodes every frame of every modality,
+/// so that a recording (from CARLA or elsewhere) can be checked before a
+/// training run trips over it. The first problem found is the error.
+pub fn verify(path: &Path) -> Result<VerifyReport> {
+    let dataset = crate::data::Dataset::open(path)?;
+    let samples: Vec<_> = dataset.samples().collect();
+    samples.par_iter().try_for_each(|s| -> Result<()> {
+        dataset.load_rgb(s.episode, s.index)?;
+        dataset.load_depth(s.episode, s.index)?;
+        dataset.load_semantic(s.episode, s.index)?;
+        Ok(())
+    })?;
+    Ok(VerifyReport {
+        episodes: dataset.episodes().len(),
+        frames: samples.len() as u64,
+        weather: dataset.info().spec.weather,
+    })
+}

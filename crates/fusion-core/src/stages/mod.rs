@@ -1,0 +1,3 @@
+//! The pipeline's stages, one function each; the binaries are thin wrappers.
+
+pub mod datagen;
