@@ -12,6 +12,7 @@
 pub mod config;
 pub mod data;
 pub mod error;
+pub mod eval;
 pub mod models;
 pub mod ops;
 pub mod stages;

@@ -1,0 +1,5 @@
+//! Evaluation: metrics, closed-loop driving, figures and reports.
+
+pub mod closed_loop;
+pub mod metrics;
+pub mod plots;
