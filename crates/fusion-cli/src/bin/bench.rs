@@ -1,0 +1,102 @@
+//! `bench`: training and inference speed of the candle models (docs/performance.md).
+//! The logic lives in `fusion_core::bench`; this file parses flags.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use fusion_core::bench::{self, BenchOptions, Stage};
+
+/// Measures training samples/s and batch-1 fusion latency on synthetic data,
+/// one worker process per thread count.
+#[derive(Debug, Parser)]
+#[command(name = "bench")]
+struct Args {
+    /// Training batch sizes, comma-separated.
+    #[arg(long, default_value = "8,32,128")]
+    batch: String,
+    /// Thread counts, comma-separated (one process each).
+    #[arg(long, default_value = "1,2")]
+    threads: String,
+    /// Timed seconds per measurement.
+    #[arg(long, default_value_t = 3.0)]
+    seconds: f64,
+    /// Warm-up seconds per measurement (at least one step always).
+    #[arg(long, default_value_t = 1.0)]
+    warmup: f64,
+    /// Least number of timed training steps per measurement.
+    #[arg(long, default_value_t = 2)]
+    min_steps: usize,
+    /// Least number of timed batch-1 inference runs.
+    #[arg(long, default_value_t = 50)]
+    latency_runs: usize,
+    /// Measurements: depth, seg, fusion, fusion-infer (comma-separated).
+    #[arg(long, default_value = "depth,seg,fusion,fusion-infer")]
+    stages: String,
+    /// Seed of the weights and the synthetic data.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Write the results as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Write weights, an input and our outputs here (for the PyTorch check).
+    #[arg(long)]
+    export_dir: Option<PathBuf>,
+    /// Only export (with --export-dir), measure nothing.
+    #[arg(long)]
+    export_only: bool,
+}
+
+fn options(a: &Args) -> Result<BenchOptions> {
+    let stages = a
+        .stages
+        .split(',')
+        .map(|s| Stage::parse(s.trim()).with_context(|| format!("--stages: unknown stage `{s}`")))
+        .collect::<Result<Vec<_>>>()?;
+    Ok(BenchOptions {
+        batches: bench::parse_list("batch", &a.batch)?,
+        threads: bench::parse_list("threads", &a.threads)?,
+        seconds: a.seconds,
+        warmup: a.warmup,
+        min_steps: a.min_steps,
+        latency_runs: a.latency_runs,
+        stages,
+        seed: a.seed,
+    })
+}
+
+fn run() -> Result<()> {
+    if let Some(spec) = bench::worker_spec_from_env()? {
+        return Ok(bench::run_worker(&spec)?);
+    }
+    let args = Args::parse();
+    let opts = options(&args)?;
+    if let Some(dir) = &args.export_dir {
+        bench::export::export(dir, opts.seed)
+            .with_context(|| format!("exporting to {}", dir.display()))?;
+        eprintln!(
+            "bench: wrote weights, input and outputs to {}",
+            dir.display()
+        );
+    }
+    if args.export_only {
+        return Ok(());
+    }
+    let report = bench::run(&opts)?;
+    print!("{}", report.table());
+    if let Some(path) = &args.json {
+        report.write_json(path)?;
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    match run() {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("bench: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

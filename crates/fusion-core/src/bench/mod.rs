@@ -1,0 +1,270 @@
+//! Training and inference speed of the candle models, measured the same way as
+//! the PyTorch reference in `scripts/bench/torch_bench.py` (docs/performance.md).
+//!
+//! What is measured, per (stage, batch, thread count), on seeded synthetic data:
+//!
+//! - `depth`: `[B, 1, 128, 128]` -> steer `[B, 1]`, Huber, backward, AdamW step.
+//! - `seg`: `[B, 3, 128, 128]` -> logits `[B, 8, 128, 128]`, per-pixel
+//!   cross-entropy, backward, AdamW step.
+//! - `fusion`: conditional head on cached `[B, 5]` + `[B, 64]` features, Huber,
+//!   backward, AdamW step.
+//! - `fusion-infer`: batch-1 latency of the full fusion step (seg encoder + depth
+//!   perception + head), median and p90.
+//!
+//! Timing ([`timing::measure`]): warm-up for at least one step and `warmup`
+//! seconds, then timed steps until `seconds` have passed (and at least
+//! `min_steps`); samples/s = batch x steps / wall time of the timed loop.
+//!
+//! Thread counts: candle 0.11.1 sizes its CPU pools once per process from
+//! `CANDLE_NUM_THREADS` / `RAYON_NUM_THREADS` (`candle_core::utils::get_num_threads`
+//! reads the latter; the pools are `OnceLock`s), and so does rayon's global pool
+//! that our max-pool uses. So [`run`] re-executes the current binary once per
+//! thread count with those variables set and [`WORKER_ENV`] holding the options
+//! as JSON; the worker measures and writes its JSON to a file named in them.
+
+pub mod export;
+pub mod report;
+pub mod timing;
+pub mod workloads;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use serde::{Deserialize, Serialize};
+
+pub use report::{BenchReport, CellResult, LatencyResult, Machine, ThreadRun};
+pub use timing::{measure, Timing};
+pub use workloads::Stage;
+
+/// Environment variable that marks a worker process; holds [`WorkerSpec`] as JSON.
+pub const WORKER_ENV: &str = "FUSION_BENCH_WORKER";
+
+/// Errors of the benchmark.
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Train(#[from] crate::train::TrainError),
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{}: {source}", path.display())]
+    Json {
+        path: PathBuf,
+        source: serde_json::Error,
+    },
+    #[error("invalid option `{option}`: {msg}")]
+    Option { option: &'static str, msg: String },
+    #[error("worker for {threads} thread(s) failed: {msg}")]
+    Worker { threads: usize, msg: String },
+}
+
+pub type Result<T, E = BenchError> = std::result::Result<T, E>;
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> BenchError + '_ {
+    move |source| BenchError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Options of one benchmark run (the CLI's flags).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BenchOptions {
+    /// Training batch sizes.
+    pub batches: Vec<usize>,
+    /// Thread counts; one worker process each.
+    pub threads: Vec<usize>,
+    /// Timed seconds per measurement.
+    pub seconds: f64,
+    /// Warm-up seconds per measurement (at least one step is always run).
+    pub warmup: f64,
+    /// Least number of timed steps per training measurement.
+    pub min_steps: usize,
+    /// Least number of timed runs of the latency measurement.
+    pub latency_runs: usize,
+    /// Which measurements.
+    pub stages: Vec<Stage>,
+    /// Seed of the weights and the synthetic data.
+    pub seed: u64,
+}
+
+impl Default for BenchOptions {
+    fn default() -> Self {
+        Self {
+            batches: vec![8, 32, 128],
+            threads: vec![1, 2],
+            seconds: 3.0,
+            warmup: 1.0,
+            min_steps: 2,
+            latency_runs: 50,
+            stages: Stage::ALL.to_vec(),
+            seed: 0,
+        }
+    }
+}
+
+impl BenchOptions {
+    pub fn validate(&self) -> Result<()> {
+        let bad = |option, msg: &str| {
+            Err(BenchError::Option {
+                option,
+                msg: msg.to_string(),
+            })
+        };
+        if self.batches.is_empty() || self.batches.contains(&0) {
+            return bad("batch", "give one or more positive batch sizes");
+        }
+        if self.threads.is_empty() || self.threads.contains(&0) {
+            return bad("threads", "give one or more positive thread counts");
+        }
+        if !(self.seconds.is_finite() && self.seconds > 0.0) {
+            return bad("seconds", "must be a positive number");
+        }
+        if !(self.warmup.is_finite() && self.warmup >= 0.0) {
+            return bad("warmup", "must be a non-negative number");
+        }
+        if self.min_steps == 0 || self.latency_runs == 0 {
+            return bad("min-steps", "min-steps and latency-runs must be positive");
+        }
+        Ok(())
+    }
+}
+
+/// What a worker process is told through [`WORKER_ENV`].
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WorkerSpec {
+    pub options: BenchOptions,
+    pub threads: usize,
+    /// Where the worker writes its [`ThreadRun`] as JSON.
+    pub out: PathBuf,
+}
+
+/// The worker spec from the environment, if this process is a worker.
+pub fn worker_spec_from_env() -> Result<Option<WorkerSpec>> {
+    match std::env::var(WORKER_ENV) {
+        Err(_) => Ok(None),
+        Ok(text) => serde_json::from_str(&text)
+            .map(Some)
+            .map_err(|source| BenchError::Json {
+                path: PathBuf::from(format!("${WORKER_ENV}")),
+                source,
+            }),
+    }
+}
+
+/// Measures everything in this process for `spec.threads` and writes the JSON.
+pub fn run_worker(spec: &WorkerSpec) -> Result<()> {
+    let got = candle_core::utils::get_num_threads();
+    if got != spec.threads {
+        return Err(BenchError::Worker {
+            threads: spec.threads,
+            msg: format!("candle sees {got} threads (RAYON_NUM_THREADS not applied)"),
+        });
+    }
+    let run = workloads::run_all(&spec.options, spec.threads)?;
+    let text = serde_json::to_string_pretty(&run).map_err(|source| BenchError::Json {
+        path: spec.out.clone(),
+        source,
+    })?;
+    std::fs::write(&spec.out, text).map_err(io_err(&spec.out))
+}
+
+/// Runs one worker process per thread count and gathers their results.
+pub fn run(options: &BenchOptions) -> Result<BenchReport> {
+    options.validate()?;
+    let exe = std::env::current_exe().map_err(io_err(Path::new("current_exe")))?;
+    let dir = tempfile_dir()?;
+    let mut runs = Vec::new();
+    for &threads in &options.threads {
+        let out = dir.join(format!("threads-{threads}.json"));
+        let spec = WorkerSpec {
+            options: options.clone(),
+            threads,
+            out: out.clone(),
+        };
+        let spec_json = serde_json::to_string(&spec).map_err(|source| BenchError::Json {
+            path: out.clone(),
+            source,
+        })?;
+        eprintln!("bench: candle worker, {threads} thread(s)");
+        let status = Command::new(&exe)
+            .env(WORKER_ENV, spec_json)
+            .env("RAYON_NUM_THREADS", threads.to_string())
+            .env("CANDLE_NUM_THREADS", threads.to_string())
+            .status()
+            .map_err(io_err(&exe))?;
+        if !status.success() {
+            return Err(BenchError::Worker {
+                threads,
+                msg: format!("exited with {status}"),
+            });
+        }
+        let text = std::fs::read_to_string(&out).map_err(io_err(&out))?;
+        let run: ThreadRun = serde_json::from_str(&text).map_err(|source| BenchError::Json {
+            path: out.clone(),
+            source,
+        })?;
+        runs.push(run);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(BenchReport::new(options.clone(), runs))
+}
+
+/// A fresh private folder under the system temp dir for the workers' files.
+fn tempfile_dir() -> Result<PathBuf> {
+    let base = std::env::temp_dir();
+    for i in 0..1000u32 {
+        let dir = base.join(format!("fusion-bench-{}-{i}", std::process::id()));
+        match std::fs::create_dir(&dir) {
+            Ok(()) => return Ok(dir),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(e) => return Err(io_err(&dir)(e)),
+        }
+    }
+    Err(io_err(&base)(std::io::Error::other(
+        "could not create a temp folder",
+    )))
+}
+
+/// Parses `"8,32,128"`.
+pub fn parse_list(option: &'static str, text: &str) -> Result<Vec<usize>> {
+    text.split(',')
+        .map(|s| {
+            s.trim().parse::<usize>().map_err(|e| BenchError::Option {
+                option,
+                msg: format!("`{s}`: {e}"),
+            })
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn options_validate_and_lists_parse() {
+        assert!(BenchOptions::default().validate().is_ok());
+        let bad = BenchOptions {
+            batches: vec![0],
+            ..Default::default()
+        };
+        assert!(bad.validate().is_err());
+        assert_eq!(parse_list("batch", "8, 32,128").unwrap(), vec![8, 32, 128]);
+        assert!(parse_list("batch", "8,x").is_err());
+        let spec = WorkerSpec {
+            options: BenchOptions::default(),
+            threads: 2,
+            out: "x.json".into(),
+        };
+        let back: WorkerSpec =
+            serde_json::from_str(&serde_json::to_string(&spec).unwrap()).unwrap();
+        assert_eq!(back.options, spec.options);
+    }
+}

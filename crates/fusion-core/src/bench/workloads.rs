@@ -1,0 +1,231 @@
+//! The measured workloads: models built and initialised from a seed, synthetic
+//! batches drawn from [`fusion_sim::Rng`], one closure per training step.
+
+use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use fusion_sim::Rng;
+use serde::{Deserialize, Serialize};
+
+use super::report::{CellResult, LatencyResult, ThreadRun};
+use super::timing::measure;
+use super::{BenchOptions, Result};
+use crate::models::{
+    init_pytorch_default, DepthNet, DepthNetConfig, FusionConfig, FusionHead, SegNet, SegNetConfig,
+};
+use crate::train::{huber, pixel_cross_entropy, AdamW, AdamWConfig};
+
+/// One measurement kind.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Stage {
+    /// Depth net training step.
+    Depth,
+    /// Segmentation net training step.
+    Seg,
+    /// Conditional fusion head training step on cached features.
+    Fusion,
+    /// Batch-1 latency of the full fusion step.
+    FusionInfer,
+}
+
+impl Stage {
+    pub const ALL: [Stage; 4] = [Stage::Depth, Stage::Seg, Stage::Fusion, Stage::FusionInfer];
+    pub const TRAIN: [Stage; 3] = [Stage::Depth, Stage::Seg, Stage::Fusion];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Depth => "depth",
+            Stage::Seg => "seg",
+            Stage::Fusion => "fusion",
+            Stage::FusionInfer => "fusion-infer",
+        }
+    }
+
+    pub fn parse(text: &str) -> Option<Stage> {
+        Stage::ALL.into_iter().find(|s| s.name() == text)
+    }
+}
+
+/// Number of segmentation classes (the default label remap).
+pub const N_CLASSES: usize = 8;
+/// Side of every input image.
+pub const SIDE: usize = 128;
+
+/// Builds a model in a fresh `VarMap`, initialised from `seed`.
+pub fn build<T>(
+    seed: u64,
+    f: impl FnOnce(VarBuilder) -> candle_core::Result<T>,
+) -> Result<(VarMap, T)> {
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    let model = f(vb)?;
+    init_pytorch_default(&vm, &mut Rng::new(seed))?;
+    Ok((vm, model))
+}
+
+pub fn uniform(rng: &mut Rng, shape: &[usize], lo: f64, hi: f64) -> Result<Tensor> {
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| rng.range(lo, hi) as f32).collect();
+    Ok(Tensor::from_vec(v, shape, &Device::Cpu)?)
+}
+
+pub fn normal(rng: &mut Rng, shape: &[usize]) -> Result<Tensor> {
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| rng.normal() as f32).collect();
+    Ok(Tensor::from_vec(v, shape, &Device::Cpu)?)
+}
+
+/// `[B, 128, 128]` u8 class ids `< 8`.
+pub fn class_ids(rng: &mut Rng, b: usize) -> Result<Tensor> {
+    let v: Vec<u8> = (0..b * SIDE * SIDE)
+        .map(|_| rng.below(N_CLASSES) as u8)
+        .collect();
+    Ok(Tensor::from_vec(v, (b, SIDE, SIDE), &Device::Cpu)?)
+}
+
+fn seg_config() -> SegNetConfig {
+    SegNetConfig {
+        n_classes: N_CLASSES,
+        ..Default::default()
+    }
+}
+
+/// A training step: forward + loss + backward + AdamW step; returns the loss.
+pub type StepFn = Box<dyn FnMut() -> Result<f32>>;
+
+/// The training step of `stage` on one fixed synthetic batch of size `b`.
+pub fn train_step(stage: Stage, b: usize, seed: u64) -> Result<StepFn> {
+    let mut rng = Rng::derive(seed, 1000 + b as u64);
+    let opt_cfg = AdamWConfig::default();
+    Ok(match stage {
+        Stage::Depth => {
+            let (vm, net) = build(seed, |vb| DepthNet::new(&DepthNetConfig::default(), vb))?;
+            let x = uniform(&mut rng, &[b, 1, SIDE, SIDE], 0.0, 1.0)?;
+            let y = uniform(&mut rng, &[b, 1], -1.0, 1.0)?;
+            let mut opt = AdamW::from_varmap(&vm, opt_cfg)?;
+            Box::new(move || {
+                let loss = huber(&net.forward(&x)?, &y)?; // [B, 1] vs [B, 1] -> []
+                opt.backward_step(&loss)?;
+                Ok(loss.to_scalar::<f32>()?)
+            })
+        }
+        Stage::Seg => {
+            let (vm, net) = build(seed, |vb| SegNet::new(&seg_config(), vb))?;
+            let x = uniform(&mut rng, &[b, 3, SIDE, SIDE], 0.0, 1.0)?;
+            let t = class_ids(&mut rng, b)?;
+            let mut opt = AdamW::from_varmap(&vm, opt_cfg)?;
+            Box::new(move || {
+                // [B, 3, 128, 128] -> [B, 8, 128, 128] vs [B, 128, 128] -> []
+                let loss = pixel_cross_entropy(&net.forward(&x)?, &t, None)?;
+                opt.backward_step(&loss)?;
+                Ok(loss.to_scalar::<f32>()?)
+            })
+        }
+        Stage::Fusion => {
+            let (vm, head) = build(seed, |vb| FusionHead::new(&FusionConfig::default(), vb))?;
+            let d = normal(&mut rng, &[b, 5])?;
+            let e = normal(&mut rng, &[b, 64])?;
+            let y = uniform(&mut rng, &[b, 1], -1.0, 1.0)?;
+            let mut opt = AdamW::from_varmap(&vm, opt_cfg)?;
+            Box::new(move || {
+                let loss = huber(&head.forward(&d, &e)?, &y)?; // ([B,5], [B,64]) -> [B,1] -> []
+                opt.backward_step(&loss)?;
+                Ok(loss.to_scalar::<f32>()?)
+            })
+        }
+        Stage::FusionInfer => {
+            return Err(super::BenchError::Option {
+                option: "stages",
+                msg: "fusion-infer is a latency measurement, not a training step".into(),
+            })
+        }
+    })
+}
+
+/// The three networks of the fusion step.
+pub struct FusionModels {
+    pub seg: SegNet,
+    pub depth: DepthNet,
+    pub head: FusionHead,
+    pub vms: [VarMap; 3],
+}
+
+impl FusionModels {
+    pub fn new(seed: u64) -> Result<Self> {
+        let (vm_s, seg) = build(seed, |vb| SegNet::new(&seg_config(), vb))?;
+        let (vm_d, depth) = build(seed + 1, |vb| DepthNet::new(&DepthNetConfig::default(), vb))?;
+        let (vm_h, head) = build(seed + 2, |vb| FusionHead::new(&FusionConfig::default(), vb))?;
+        Ok(Self {
+            seg,
+            depth,
+            head,
+            vms: [vm_s, vm_d, vm_h],
+        })
+    }
+
+    /// `rgb [B, 3, 128, 128]`, `depth [B, 1, 128, 128]` -> steer `[B, 1]`.
+    pub fn step(&self, rgb: &Tensor, depth: &Tensor) -> Result<Tensor> {
+        let e = self.seg.encode(rgb)?; // -> [B, 64]
+        let d = self.depth.features(depth)?; // -> [B, 5]
+        Ok(self.head.forward(&d, &e)?) // -> [B, 1]
+    }
+}
+
+/// Every measurement of `options` in this process, which runs `threads` threads.
+pub fn run_all(options: &BenchOptions, threads: usize) -> Result<ThreadRun> {
+    let mut cells = Vec::new();
+    for &stage in &options.stages {
+        if stage == Stage::FusionInfer {
+            continue;
+        }
+        for &b in &options.batches {
+            let mut step = train_step(stage, b, options.seed)?;
+            let t = measure(options.warmup, options.seconds, options.min_steps, || {
+                step().map(|_| ())
+            })?;
+            let cell = CellResult::from_timing(stage, b, threads, &t);
+            eprintln!(
+                "  {:<8} batch {:>4}  threads {threads}  {:>9.1} samples/s  ({} steps)",
+                stage.name(),
+                b,
+                cell.samples_per_s,
+                cell.steps
+            );
+            cells.push(cell);
+        }
+    }
+    let latency = if options.stages.contains(&Stage::FusionInfer) {
+        let models = FusionModels::new(options.seed)?;
+        let mut rng = Rng::derive(options.seed, 7);
+        let rgb = uniform(&mut rng, &[1, 3, SIDE, SIDE], 0.0, 1.0)?;
+        let depth = uniform(&mut rng, &[1, 1, SIDE, SIDE], 0.0, 1.0)?;
+        let t = measure(
+            options.warmup,
+            options.seconds,
+            options.latency_runs,
+            || {
+                models
+                    .step(&rgb, &depth)?
+                    .to_vec2::<f32>()
+                    .map(|_| ())
+                    .map_err(super::BenchError::from)
+            },
+        )?;
+        let l = LatencyResult::from_timing(threads, &t);
+        eprintln!(
+            "  fusion-infer batch    1  threads {threads}  median {:.3} ms  p90 {:.3} ms  ({} runs)",
+            l.median_ms, l.p90_ms, l.runs
+        );
+        Some(l)
+    } else {
+        None
+    };
+    Ok(ThreadRun {
+        framework: "candle".into(),
+        version: "candle 0.11.1".into(),
+        threads,
+        reported_threads: candle_core::utils::get_num_threads(),
+        cells,
+        latency,
+    })
+}
