@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# Benchmark: candle models vs PyTorch implementations of the same networks, on
+# this machine's CPU, in one run (docs/performance.md). Not a test; CI never runs it.
+#
+#   scripts/bench.sh                      # batches 8,32,128; threads 1,2; 3 s per cell
+#   BATCH=8 THREADS=1 SECONDS_PER_CELL=1 scripts/bench.sh
+#
+# Creates .venv-bench/ once (pip install torch safetensors numpy: PyPI's torch
+# brings its CUDA libraries, ~5 GB), builds the bench binary (release), checks
+# that our weight files load strictly into the PyTorch modules and give the same
+# outputs (1e-4), runs both, and writes docs/bench/<date>.{json,md}.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+BATCH=${BATCH:-8,32,128}
+THREADS=${THREADS:-1,2}
+SECONDS_PER_CELL=${SECONDS_PER_CELL:-3}
+WARMUP=${WARMUP:-1}
+OUT_DIR=${OUT_DIR:-docs/bench}
+STAMP=${STAMP:-$(date +%Y-%m-%d)}
+VENV=.venv-bench
+PY=$VENV/bin/python
+
+if ! "$PY" -c 'import torch, safetensors, numpy' 2>/dev/null; then
+    echo "bench.sh: installing torch into $VENV (once; a few GB)" >&2
+    python3 -m venv "$VENV"
+    "$VENV/bin/pip" install --quiet torch safetensors numpy
+fi
+
+cargo build --release -p fusion-cli --bin bench
+BENCH=target/release/bench
+
+work=$(mktemp -d)
+trap 'rm -rf "$work"' EXIT
+
+echo "bench.sh: parity check (strict load, outputs to 1e-4)" >&2
+"$BENCH" --export-dir "$work/export" --export-only
+"$PY" scripts/bench/torch_bench.py --check "$work/export"
+
+args=(--batch "$BATCH" --threads "$THREADS" --seconds "$SECONDS_PER_CELL" --warmup "$WARMUP")
+load_before=$(cut -d' ' -f1-3 /proc/loadavg)
+echo "bench.sh: candle (load average $load_before)" >&2
+"$BENCH" "${args[@]}" --json "$work/candle.json" >/dev/null
+echo "bench.sh: torch" >&2
+"$PY" scripts/bench/torch_bench.py "${args[@]}" --json "$work/torch.json"
+load_after=$(cut -d' ' -f1-3 /proc/loadavg)
+
+mkdir -p "$OUT_DIR"
+cpu=$(lscpu | sed -n 's/^Model name:[[:space:]]*//p')
+cores=$(lscpu | sed -n 's/^CPU(s):[[:space:]]*//p')
+tpc=$(lscpu | sed -n 's/^Thread(s) per core:[[:space:]]*//p')
+"$PY" scripts/bench/combine.py "$work/candle.json" "$work/torch.json" \
+    --md "$OUT_DIR/$STAMP.md" --json "$OUT_DIR/$STAMP.json" \
+    --command "BATCH=$BATCH THREADS=$THREADS SECONDS_PER_CELL=$SECONDS_PER_CELL WARMUP=$WARMUP scripts/bench.sh" \
+    --note "lscpu: $cpu, CPU(s) $cores, threads per core $tpc" \
+    --note "load average (1/5/15 min) before: $load_before, after: $load_after"
+echo "bench.sh: wrote $OUT_DIR/$STAMP.md and $OUT_DIR/$STAMP.json" >&2
