@@ -37,21 +37,32 @@ echo "bench.sh: parity check (strict load, outputs to 1e-4)" >&2
 "$BENCH" --export-dir "$work/export" --export-only
 "$PY" scripts/bench/torch_bench.py --check "$work/export"
 
-args=(--batch "$BATCH" --threads "$THREADS" --seconds "$SECONDS_PER_CELL" --warmup "$WARMUP")
+# Candle and torch run back to back for each (threads, stage), one fresh process
+# each, so that both see about the same machine load.
+common=(--batch "$BATCH" --seconds "$SECONDS_PER_CELL" --warmup "$WARMUP")
 load_before=$(cut -d' ' -f1-3 /proc/loadavg)
-echo "bench.sh: candle (load average $load_before)" >&2
-"$BENCH" "${args[@]}" --json "$work/candle.json" >/dev/null
-echo "bench.sh: torch" >&2
-"$PY" scripts/bench/torch_bench.py "${args[@]}" --json "$work/torch.json"
+candle_files=() torch_files=() loads=""
+for n in ${THREADS//,/ }; do
+    for stage in depth seg fusion fusion-infer; do
+        l1=$(cut -d' ' -f1 /proc/loadavg)
+        loads+="$stage/$n:$l1 "
+        echo "bench.sh: $stage, $n thread(s), load average $l1" >&2
+        c="$work/candle-$n-$stage.json" t="$work/torch-$n-$stage.json"
+        "$BENCH" "${common[@]}" --threads "$n" --stages "$stage" --json "$c" >/dev/null
+        "$PY" scripts/bench/torch_bench.py "${common[@]}" --threads "$n" --stages "$stage" --json "$t"
+        candle_files+=("$c") torch_files+=("$t")
+    done
+done
 load_after=$(cut -d' ' -f1-3 /proc/loadavg)
 
 mkdir -p "$OUT_DIR"
 cpu=$(lscpu | sed -n 's/^Model name:[[:space:]]*//p')
 cores=$(lscpu | sed -n 's/^CPU(s):[[:space:]]*//p')
 tpc=$(lscpu | sed -n 's/^Thread(s) per core:[[:space:]]*//p')
-"$PY" scripts/bench/combine.py "$work/candle.json" "$work/torch.json" \
+"$PY" scripts/bench/combine.py --candle "${candle_files[@]}" --torch "${torch_files[@]}" \
     --md "$OUT_DIR/$STAMP.md" --json "$OUT_DIR/$STAMP.json" \
     --command "BATCH=$BATCH THREADS=$THREADS SECONDS_PER_CELL=$SECONDS_PER_CELL WARMUP=$WARMUP scripts/bench.sh" \
     --note "lscpu: $cpu, CPU(s) $cores, threads per core $tpc" \
-    --note "load average (1/5/15 min) before: $load_before, after: $load_after"
+    --note "load average (1/5/15 min) before: $load_before, after: $load_after" \
+    --note "1-min load average as each stage/threads pair started: ${loads% }"
 echo "bench.sh: wrote $OUT_DIR/$STAMP.md and $OUT_DIR/$STAMP.json" >&2

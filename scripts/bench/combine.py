@@ -1,7 +1,11 @@
 """Joins a candle report (`bench --json`) and a torch report (`torch_bench.py
 --json`) into one table; writes it as Markdown and the merged JSON.
 
-    combine.py CANDLE.json TORCH.json --md OUT.md --json OUT.json [--command CMD] [--note TEXT]
+    combine.py --candle C1.json [C2.json ...] --torch T1.json [...] --md OUT.md --json OUT.json
+               [--command CMD] [--note TEXT]
+
+Each side may come in several files (bench.sh runs one process per thread count
+and stage, candle and torch back to back); their `runs` are concatenated.
 """
 
 import argparse
@@ -15,17 +19,23 @@ def index(runs):
     return cells, lat
 
 
+def load(paths):
+    docs = [json.load(open(p)) for p in paths]
+    out = dict(docs[0])
+    out["runs"] = [r for d in docs for r in d["runs"]]
+    return out
+
+
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("candle")
-    p.add_argument("torch")
+    p.add_argument("--candle", nargs="+", required=True)
+    p.add_argument("--torch", nargs="+", required=True)
     p.add_argument("--md")
     p.add_argument("--json")
     p.add_argument("--command", default="")
     p.add_argument("--note", action="append", default=[])
     a = p.parse_args()
-    candle = json.load(open(a.candle))
-    torch = json.load(open(a.torch))
+    candle, torch = load(a.candle), load(a.torch)
     cc, cl = index(candle["runs"])
     tc, tl = index(torch["runs"])
     order = {"depth": 0, "seg": 1, "fusion": 2}
