@@ -1,5 +1,6 @@
 //! Library of the pipeline: everything that is not argv parsing.
 //!
+//! - [`bench`]: training and inference speed measurements (`scripts/bench.sh`).
 //! - [`config`]: strict TOML loading of each stage's configuration.
 //! - [`data`]: the on-disk dataset format every stage reads (`docs/dataset-format.md`)
 //!   and the label remap tables.
@@ -7,8 +8,10 @@
 //! - [`ops`]: candle custom ops of the project's own (max-pool with a correct backward).
 //! - [`stages`]: one `run` per pipeline stage (datagen, ...).
 //! - [`train`]: optimiser, losses, checkpoints, sensor-failure injection.
+//! - [`eval`]: metrics, closed-loop driving, figures.
 //! - [`error`]: the project's error type; every message is one line naming the file.
 
+pub mod bench;
 pub mod config;
 pub mod data;
 pub mod error;
