@@ -56,6 +56,46 @@ pub enum Error {
     /// An output path that exists already; writers never replace or delete.
     #[error("{}: already exists; refusing to overwrite it (choose a new path or remove it yourself)", .path.display())]
     AlreadyExists { path: PathBuf },
+
+    /// A weights or checkpoint file that cannot be used: not safetensors, from
+    /// the wrong stage, a missing tensor or one of the wrong shape.
+    #[error("{}: {msg}", .path.display())]
+    Weights { path: PathBuf, msg: String },
+
+    /// A tensor computation failed. Not caused by a file (a bug, or memory);
+    /// the only variant without a path.
+    #[error("tensor computation failed: {0}")]
+    Compute(String),
+}
+
+impl From<candle_core::Error> for Error {
+    fn from(e: candle_core::Error) -> Self {
+        Error::Compute(one_line(&e.to_string()))
+    }
+}
+
+impl From<crate::train::TrainError> for Error {
+    /// The training primitives' errors; those that name a file keep it.
+    fn from(e: crate::train::TrainError) -> Self {
+        use crate::train::TrainError as T;
+        match e {
+            T::Candle(e) => e.into(),
+            T::Io { path, source } => Error::Io { path, source },
+            T::Safetensors { path, source } => Error::Weights {
+                path,
+                msg: format!(
+                    "not a valid safetensors file: {}",
+                    one_line(&source.to_string())
+                ),
+            },
+            T::Format { path, msg } => Error::Weights {
+                path,
+                msg: one_line(&msg),
+            },
+            T::Config { field, msg } => Error::Compute(format!("setting {field}: {msg}")),
+            T::Mismatch(msg) => Error::Compute(one_line(&msg)),
+        }
+    }
 }
 
 impl Error {
@@ -74,6 +114,13 @@ impl Error {
         }
     }
 
+    pub(crate) fn weights(path: impl Into<PathBuf>, msg: impl Into<String>) -> Error {
+        Error::Weights {
+            path: path.into(),
+            msg: msg.into(),
+        }
+    }
+
     pub(crate) fn field(
         path: impl Into<PathBuf>,
         line: Option<usize>,
@@ -88,17 +135,19 @@ impl Error {
         }
     }
 
-    /// The file the error is about.
-    pub fn path(&self) -> &Path {
-        match self {
+    /// The file the error is about (`None` only for [`Error::Compute`]).
+    pub fn path(&self) -> Option<&Path> {
+        Some(match self {
             Error::Io { path, .. }
             | Error::Syntax { path, .. }
             | Error::Field { path, .. }
             | Error::Invalid { path, .. }
             | Error::Image { path, .. }
             | Error::IncompleteDataset { path }
-            | Error::AlreadyExists { path } => path,
-        }
+            | Error::AlreadyExists { path }
+            | Error::Weights { path, .. } => path,
+            Error::Compute(_) => return None,
+        })
     }
 }
 

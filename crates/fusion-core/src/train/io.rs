@@ -115,7 +115,32 @@ pub fn to_bytes(
     } else {
         Some(metadata)
     };
-    safetensors::serialize(views, md).map_err(|e| TrainError::Mismatch(e.to_string()))
+    let mut bytes =
+        safetensors::serialize(views, md).map_err(|e| TrainError::Mismatch(e.to_string()))?;
+    sort_header(&mut bytes)?;
+    Ok(bytes)
+}
+
+/// Rewrites the JSON header with sorted keys, in place. `safetensors`
+/// serialises the metadata `HashMap` in its per-process random order, so two
+/// runs writing the same tensors and metadata would give different bytes; the
+/// sorted header (same length: same keys and values) makes files reproducible.
+fn sort_header(bytes: &mut [u8]) -> Result<()> {
+    let bad = |msg: &str| TrainError::Mismatch(format!("safetensors header: {msg}"));
+    let mut len8 = [0u8; 8];
+    len8.copy_from_slice(bytes.get(..8).ok_or_else(|| bad("too short"))?);
+    let n = usize::try_from(u64::from_le_bytes(len8)).map_err(|_| bad("too long"))?;
+    let header = bytes.get_mut(8..8 + n).ok_or_else(|| bad("truncated"))?;
+    // serde_json's Map is a BTreeMap (no `preserve_order`): keys come out sorted.
+    let value: serde_json::Value =
+        serde_json::from_slice(header).map_err(|e| bad(&e.to_string()))?;
+    let sorted = serde_json::to_vec(&value).map_err(|e| bad(&e.to_string()))?;
+    if sorted.len() > n {
+        return Err(bad("grew when sorted"));
+    }
+    header[..sorted.len()].copy_from_slice(&sorted);
+    header[sorted.len()..].fill(b' ');
+    Ok(())
 }
 
 /// Writes a safetensors file atomically.
