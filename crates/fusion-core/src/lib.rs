@@ -5,7 +5,9 @@
 //!   and the label remap tables.
 //! - [`models`]: the segmentation net, the depth control net and the fusion heads.
 //! - [`ops`]: candle custom ops of the project's own (max-pool with a correct backward).
-//! - [`train`]: optimiser, losses, checkpoints, sensor-failure injection.
+//! - [`train`]: optimiser, losses, checkpoints, sensor-failure injection, the
+//!   shared epoch loop, in-memory data and the feature cache.
+//! - [`stages`]: the training stages, `run(config) -> outcome`, one per binary.
 //! - [`error`]: the project's error type; every message is one line naming the file.
 
 pub mod config;
@@ -13,6 +15,7 @@ pub mod data;
 pub mod error;
 pub mod models;
 pub mod ops;
+pub mod stages;
 pub mod train;
 
 pub use error::{Error, Result};

@@ -6,6 +6,9 @@
 //! directory (the repository root in the README's commands).
 
 pub mod datagen;
+pub mod depth;
+pub mod fusion;
+pub mod seg;
 
 use std::path::Path;
 
@@ -29,6 +32,23 @@ pub fn load_toml<T: DeserializeOwned>(path: impl AsRef<Path>) -> Result<T> {
     let path = path.as_ref();
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     parse_toml(&text, path)
+}
+
+/// Checks the `[training]` and `[optimiser]` tables every training stage has.
+pub fn check_common(
+    path: &Path,
+    training: &crate::train::LoopConfig,
+    optimiser: &crate::train::AdamWConfig,
+) -> Result<()> {
+    training
+        .check()
+        .map_err(|(field, msg)| Error::field(path, None, field, msg))?;
+    optimiser.validate().map_err(|e| match e {
+        crate::train::TrainError::Config { field, msg } => {
+            Error::field(path, None, format!("optimiser.{field}"), msg)
+        }
+        e => Error::field(path, None, "optimiser", e.to_string()),
+    })
 }
 
 #[cfg(test)]

@@ -7,18 +7,32 @@
 //! - [`loss`]: Huber (delta 1) and per-pixel cross-entropy.
 //! - [`failure`]: the paper's sensor-failure injection.
 //! - [`io`]: safetensors with metadata, written atomically.
+//! - [`epoch`]: the shared training loop (shuffle, batches, validation, early
+//!   stop, best weights, checkpoint every epoch, `metrics.json`).
+//! - [`progress`]: the loop's indicatif bars.
+//! - [`images`]: a dataset decoded once into memory; batches; the episode split.
+//! - [`frozen`]: loading a frozen producer from another stage's weight file.
+//! - [`cache`]: the frozen producers' features, computed once.
 
 pub mod adamw;
+pub mod cache;
 pub mod checkpoint;
+pub mod epoch;
 pub mod error;
 pub mod failure;
+pub mod frozen;
+pub mod images;
 pub mod io;
 pub mod loss;
+pub mod progress;
 
 pub use adamw::{AdamW, AdamWConfig, AdamWState};
+pub use cache::{extract_features, FeatureCache, Row};
 pub use checkpoint::{
     load_checkpoint, load_weights_strict, save_checkpoint, save_weights, Checkpoint, TrainingState,
 };
+pub use epoch::{LoopConfig, LoopHistory, Task, Validation};
 pub use error::TrainError;
 pub use failure::{FailureConfig, FailureInjector, RgbFailureKind, SensorCondition};
+pub use images::{split_by_episode, Images, Split, Wanted};
 pub use loss::{huber, pixel_cross_entropy};

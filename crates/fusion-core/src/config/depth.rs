@@ -1,0 +1,64 @@
+//! Configuration of `depth-train` (`configs/*/depth.toml`).
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::models::DepthNetConfig;
+use crate::train::{AdamWConfig, LoopConfig};
+
+/// Default depth clip: metres beyond it read as "far" (1.0 after scaling).
+pub const DEFAULT_MAX_DEPTH_M: f32 = 50.0;
+
+fn default_max_depth() -> f32 {
+    DEFAULT_MAX_DEPTH_M
+}
+
+/// `depth-train`: the paper's depth control net, from scratch, depth -> steering.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DepthTrainConfig {
+    /// Output folder (weights, config.json, metrics.json, checkpoint).
+    pub run_dir: PathBuf,
+    /// Training dataset folder.
+    pub train_data: PathBuf,
+    /// Depth is clipped to this many metres and divided by it: input in [0, 1].
+    #[serde(default = "default_max_depth")]
+    pub max_depth_m: f32,
+    #[serde(default)]
+    pub model: DepthNetConfig,
+    #[serde(default)]
+    pub training: LoopConfig,
+    #[serde(default)]
+    pub optimiser: AdamWConfig,
+}
+
+/// Checks a `max_depth_m` value; `field` names it.
+pub fn check_max_depth(path: &Path, field: &str, v: f32) -> Result<()> {
+    if !(v.is_finite() && v > 0.0 && v <= fusion_sim::MAX_DEPTH_M) {
+        return Err(Error::field(
+            path,
+            None,
+            field,
+            format!(
+                "must be in (0, {}] metres, got {v}",
+                fusion_sim::MAX_DEPTH_M
+            ),
+        ));
+    }
+    Ok(())
+}
+
+impl DepthTrainConfig {
+    /// Reads `path` strictly and checks ranges; errors name the file and field.
+    pub fn load(path: &Path) -> Result<Self> {
+        let cfg: Self = super::load_toml(path)?;
+        super::check_common(path, &cfg.training, &cfg.optimiser)?;
+        check_max_depth(path, "max_depth_m", cfg.max_depth_m)?;
+        cfg.model
+            .feature_dim()
+            .map_err(|e| Error::field(path, None, "model", e.to_string()))?;
+        Ok(cfg)
+    }
+}

@@ -1,0 +1,132 @@
+//! Configuration of `fusion-train` (`configs/*/fusion-<mode>.toml`).
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::depth::{check_max_depth, DEFAULT_MAX_DEPTH_M};
+use crate::error::{Error, Result};
+use crate::models::{DepthNetConfig, FusionConfig, SegNetConfig};
+use crate::train::{AdamWConfig, FailureConfig, LoopConfig};
+
+fn encoder() -> String {
+    "encoder".into()
+}
+
+fn perception() -> String {
+    "perception".into()
+}
+
+fn default_max_depth() -> f32 {
+    DEFAULT_MAX_DEPTH_M
+}
+
+fn default_extract_batch() -> usize {
+    64
+}
+
+/// The frozen segmentation encoder (`[seg]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FrozenSeg {
+    /// `seg.safetensors` written by seg-train.
+    pub weights: PathBuf,
+    /// Prefix of the encoder's tensors in that file.
+    #[serde(default = "encoder")]
+    pub prefix: String,
+    /// Sizes of the net that wrote it (must match the file's shapes).
+    #[serde(default)]
+    pub model: SegNetConfig,
+}
+
+/// The frozen depth perception (`[depth]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FrozenDepth {
+    /// `depth.safetensors` written by depth-train.
+    pub weights: PathBuf,
+    /// Prefix of the perception's tensors in that file.
+    #[serde(default = "perception")]
+    pub prefix: String,
+    /// Depth clip used by depth-train (checked against the file's metadata).
+    #[serde(default = "default_max_depth")]
+    pub max_depth_m: f32,
+    #[serde(default)]
+    pub model: DepthNetConfig,
+}
+
+/// `fusion-train`: the fusion head on cached frozen features with failure injection.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FusionTrainConfig {
+    /// Output folder (weights, config.json, metrics.json, checkpoint).
+    pub run_dir: PathBuf,
+    /// Training dataset folder (RGB and depth of the same frames).
+    pub train_data: PathBuf,
+    /// Batch size of the one-off feature extraction.
+    #[serde(default = "default_extract_batch")]
+    pub extract_batch: usize,
+    pub seg: FrozenSeg,
+    pub depth: FrozenDepth,
+    #[serde(default)]
+    pub head: FusionConfig,
+    #[serde(default)]
+    pub failure: FailureConfig,
+    #[serde(default)]
+    pub training: LoopConfig,
+    #[serde(default)]
+    pub optimiser: AdamWConfig,
+}
+
+impl FusionTrainConfig {
+    /// Reads `path` strictly and checks ranges; errors name the file and field.
+    pub fn load(path: &Path) -> Result<Self> {
+        let cfg: Self = super::load_toml(path)?;
+        super::check_common(path, &cfg.training, &cfg.optimiser)?;
+        check_max_depth(path, "depth.max_depth_m", cfg.depth.max_depth_m)?;
+        if cfg.extract_batch == 0 {
+            return Err(Error::field(
+                path,
+                None,
+                "extract_batch",
+                "must be at least 1",
+            ));
+        }
+        cfg.failure.validate().map_err(|e| match e {
+            crate::train::TrainError::Config { field, msg } => Error::field(path, None, field, msg),
+            e => Error::field(path, None, "failure", e.to_string()),
+        })?;
+        let fdim = cfg
+            .depth
+            .model
+            .feature_dim()
+            .map_err(|e| Error::field(path, None, "depth.model", e.to_string()))?;
+        cfg.seg
+            .model
+            .bottleneck_side()
+            .map_err(|e| Error::field(path, None, "seg.model", e.to_string()))?;
+        if cfg.head.depth_dim != fdim {
+            return Err(Error::field(
+                path,
+                None,
+                "head.depth_dim",
+                format!(
+                    "{} but the depth net gives {fdim} features",
+                    cfg.head.depth_dim
+                ),
+            ));
+        }
+        if cfg.head.embedding_dim != cfg.seg.model.embedding_dim {
+            return Err(Error::field(
+                path,
+                None,
+                "head.embedding_dim",
+                format!(
+                    "{} but seg.model.embedding_dim is {}",
+                    cfg.head.embedding_dim, cfg.seg.model.embedding_dim
+                ),
+            ));
+        }
+        Ok(cfg)
+    }
+}

@@ -1,0 +1,214 @@
+//! Stage 2, `depth-train`: the paper's depth control net from scratch, depth
+//! map -> steering, Huber loss (delta 1). Depth is clipped to `max_depth_m`
+//! and scaled to [0, 1]; a blank sensor is all zeros. Writes
+//! `<run_dir>/depth.safetensors` (`perception.*`, `control.*`) and reports the
+//! validation Huber loss beside the baseline of always predicting the mean
+//! training steering.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{DType, Device, Module, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use fusion_sim::Rng;
+use serde_json::{json, Map};
+
+use super::run_dir::{precheck, prepare, RunOptions};
+use crate::config::depth::DepthTrainConfig;
+use crate::data::Dataset;
+use crate::error::{Error, Result};
+use crate::models::{init_pytorch_default, DepthNet};
+use crate::train::epoch::{self, write_json, LoopSpec, STREAM_INIT, STREAM_SPLIT};
+use crate::train::images::check_image_size;
+use crate::train::{huber, split_by_episode, AdamW, Images, Task, Validation, Wanted};
+
+pub const STAGE: &str = "depth";
+pub const OUTPUT_FILE: &str = "depth.safetensors";
+/// Metadata key of the depth clip in `depth.safetensors` (metres, as text).
+pub const MAX_DEPTH_KEY: &str = "fusion.max_depth_m";
+
+/// What a finished (or stopped) run produced.
+#[derive(Debug, Clone)]
+pub struct DepthOutcome {
+    pub weights: Option<PathBuf>,
+    /// Validation Huber loss of the best weights.
+    pub val_huber: Option<f64>,
+    /// Validation Huber loss of predicting the mean training steering.
+    pub baseline_huber: f64,
+}
+
+/// Huber loss (delta 1) of a constant prediction `c` against `targets`.
+pub fn constant_huber(c: f32, targets: &[f32]) -> f64 {
+    let sum: f64 = targets
+        .iter()
+        .map(|&t| {
+            let d = f64::from((c - t).abs());
+            if d < 1.0 {
+                0.5 * d * d
+            } else {
+                d - 0.5
+            }
+        })
+        .sum();
+    sum / targets.len().max(1) as f64
+}
+
+struct DepthTask<'a> {
+    net: &'a DepthNet,
+    images: &'a Images,
+    train: &'a [usize],
+    val: &'a [usize],
+    batch: usize,
+    baseline: f64,
+    buf: Vec<f32>,
+    dev: Device,
+}
+
+impl Task for DepthTask<'_> {
+    fn batch_loss(&mut self, batch: &[usize], _rng: &mut Rng) -> Result<Tensor> {
+        let idx: Vec<usize> = batch.iter().map(|&p| self.train[p]).collect();
+        let x = self.images.depth_batch(&idx, &mut self.buf, &self.dev)?; // [B, 1, 128, 128]
+        let y = self.images.steer_batch(&idx, &self.dev)?; // [B, 1]
+        Ok(huber(&self.net.forward(&x)?, &y)?)
+    }
+
+    fn validate(&mut self) -> Result<Validation> {
+        let mut sum = 0f64;
+        for idx in self.val.chunks(self.batch) {
+            let x = self.images.depth_batch(idx, &mut self.buf, &self.dev)?;
+            let y = self.images.steer_batch(idx, &self.dev)?;
+            let l = huber(&self.net.forward(&x)?.detach(), &y)?;
+            sum += f64::from(l.to_scalar::<f32>()?) * idx.len() as f64;
+        }
+        let loss = sum / self.val.len().max(1) as f64;
+        let mut metrics = Map::new();
+        metrics.insert("huber".into(), json!(loss));
+        metrics.insert("baseline_mean_steer_huber".into(), json!(self.baseline));
+        Ok(Validation {
+            loss,
+            metrics,
+            log: format!(
+                "huber {:.3}e-3 (mean-steer baseline {:.3}e-3)",
+                loss * 1e3,
+                self.baseline * 1e3
+            ),
+        })
+    }
+}
+
+/// Runs `depth-train` with the config at `config_path`.
+pub fn run(config_path: &Path, opts: &RunOptions) -> Result<DepthOutcome> {
+    let cfg = DepthTrainConfig::load(config_path)?;
+    precheck(&cfg.run_dir, opts)?;
+    let ds = Dataset::open(&cfg.train_data)?;
+    check_image_size(&ds, cfg.model.image_size)?;
+    let t0 = Instant::now();
+    let images = Images::load(
+        &ds,
+        Wanted {
+            rgb: false,
+            labels: None,
+            depth_max_m: Some(cfg.max_depth_m),
+        },
+    )?;
+    let seed = cfg.training.seed;
+    let split = split_by_episode(
+        &ds,
+        &images,
+        cfg.training.val_fraction,
+        &mut Rng::derive(seed, STREAM_SPLIT),
+    )?;
+    println!(
+        "{STAGE:<6} {}: {} samples decoded in {:.1} s; {} train, {} validation (episodes {})",
+        ds.root().display(),
+        images.n,
+        t0.elapsed().as_secs_f64(),
+        split.train.len(),
+        split.val.len(),
+        split.val_episodes.join(",")
+    );
+    let mean = split
+        .train
+        .iter()
+        .map(|&i| f64::from(images.steer[i]))
+        .sum::<f64>()
+        / split.train.len().max(1) as f64;
+    let val_steer: Vec<f32> = split.val.iter().map(|&i| images.steer[i]).collect();
+    let baseline = constant_huber(mean as f32, &val_steer);
+    let dev = Device::Cpu;
+    let varmap = VarMap::new();
+    let net = DepthNet::new(
+        &cfg.model,
+        VarBuilder::from_varmap(&varmap, DType::F32, &dev),
+    )?;
+    init_pytorch_default(&varmap, &mut Rng::derive(seed, STREAM_INIT))?;
+    let mut opt = AdamW::from_varmap(&varmap, cfg.optimiser.clone())?;
+    let resolved =
+        serde_json::to_value(&cfg).map_err(|e| Error::Compute(format!("config to JSON: {e}")))?;
+    let run = prepare(&cfg.run_dir, STAGE, &resolved, config_path, opts)?;
+    let mut task = DepthTask {
+        net: &net,
+        images: &images,
+        train: &split.train,
+        val: &split.val,
+        batch: cfg.training.batch_size,
+        baseline,
+        buf: Vec::new(),
+        dev,
+    };
+    let outcome = epoch::run(
+        LoopSpec {
+            stage: STAGE,
+            cfg: &cfg.training,
+            run_dir: &run.path,
+            varmap: &varmap,
+            opt: &mut opt,
+            n_train: split.train.len(),
+            resume: run.resume.clone(),
+            stop_after: opts.stop_after,
+            weights_metadata: run.metadata.clone(),
+        },
+        &mut task,
+    )?;
+    if outcome.interrupted {
+        return Ok(DepthOutcome {
+            weights: None,
+            val_huber: None,
+            baseline_huber: baseline,
+        });
+    }
+    crate::train::load_weights_strict(&outcome.best_path, &varmap)?;
+    let val = task.validate()?;
+    let out = run.write_output(
+        &outcome.best_path,
+        &varmap,
+        OUTPUT_FILE,
+        &[(MAX_DEPTH_KEY, cfg.max_depth_m.to_string())],
+    )?;
+    write_json(
+        &run.path.join(epoch::METRICS_FILE),
+        &json!({
+            "stage": STAGE,
+            "status": "done",
+            "weights": out,
+            "train_samples": split.train.len(),
+            "val_samples": split.val.len(),
+            "val_episodes": split.val_episodes,
+            "mean_train_steer": mean,
+            "best_epoch": outcome.history.best_epoch,
+            "stopped_early": outcome.history.stopped_early,
+            "val": { "loss": val.loss, "metrics": val.metrics },
+            "history": outcome.history,
+        }),
+    )?;
+    println!(
+        "{STAGE:<6} best epoch {}: val {}",
+        outcome.history.best_epoch, val.log
+    );
+    println!("{STAGE:<6} wrote {}", out.display());
+    Ok(DepthOutcome {
+        weights: Some(out),
+        val_huber: Some(val.loss),
+        baseline_huber: baseline,
+    })
+}

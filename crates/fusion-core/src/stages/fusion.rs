@@ -1,0 +1,388 @@
+//! Stage 3, `fusion-train`: a fusion head (`models::fusion`, mode from TOML)
+//! over the frozen seg encoder and depth perception named in the config.
+//!
+//! The producers are loaded read-only and checked (names, shapes, stage);
+//! because they are frozen, their outputs for every sample and for a blank
+//! RGB / depth image are computed once ([`crate::train::cache`]) and the head
+//! trains on that cache. The paper's failure injection
+//! ([`crate::train::failure`]) re-draws each sample's sensor condition every
+//! epoch: blank depth, RGB swapped with another training sample's, blank RGB,
+//! or both correct.
+//!
+//! Validation reports the Huber loss with both sensors, depth only (blank
+//! RGB), RGB only (blank depth) and swapped RGB; early stopping watches their
+//! mixture weighted by the failure probabilities. `fusion.safetensors` records
+//! the resolved config and the sha256 of each frozen input in its metadata
+//! (`fusion.inputs`), as does `metrics.json`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use fusion_sim::Rng;
+use serde_json::{json, Map, Value};
+
+use super::depth::{constant_huber, MAX_DEPTH_KEY};
+use super::run_dir::{precheck, prepare, RunOptions};
+use crate::config::fusion::FusionTrainConfig;
+use crate::data::Dataset;
+use crate::error::{Error, Result};
+use crate::models::{init_pytorch_default, DepthNet, FusionHead, SegNet};
+use crate::train::epoch::{self, write_json, LoopSpec, STREAM_INIT, STREAM_SPLIT};
+use crate::train::frozen::{load_prefixed, FrozenFile};
+use crate::train::images::check_image_size;
+use crate::train::{
+    extract_features, huber, split_by_episode, AdamW, FailureInjector, FeatureCache, Images,
+    RgbFailureKind, Row, SensorCondition, Task, Validation, Wanted,
+};
+
+pub const STAGE: &str = "fusion";
+pub const OUTPUT_FILE: &str = "fusion.safetensors";
+/// Metadata key of the frozen inputs (JSON: path, prefix, sha256 of each).
+pub const INPUTS_KEY: &str = "fusion.inputs";
+
+/// What a finished (or stopped) run produced.
+#[derive(Debug, Clone)]
+pub struct FusionOutcome {
+    pub weights: Option<PathBuf>,
+    /// Validation Huber loss per condition of the best weights:
+    /// `both`, `depth_only`, `rgb_only`, `rgb_swapped`.
+    pub val: Map<String, Value>,
+}
+
+/// The frozen producers, loaded and checked.
+pub struct Producers {
+    pub seg: SegNet,
+    pub depth: DepthNet,
+    pub seg_file: FrozenFile,
+    pub depth_file: FrozenFile,
+    /// `fusion.inputs`: what the head is built from.
+    pub inputs: Value,
+}
+
+/// Loads the frozen seg encoder and depth perception named in `cfg`;
+/// `config_path` names the config in errors about its fields. Reusable by
+/// evaluation.
+pub fn load_producers(cfg: &FusionTrainConfig, config_path: &Path) -> Result<Producers> {
+    let dev = Device::Cpu;
+    let seg_vm = VarMap::new();
+    let seg = SegNet::new(
+        &cfg.seg.model,
+        VarBuilder::from_varmap(&seg_vm, DType::F32, &dev),
+    )?;
+    let seg_file = load_prefixed(&cfg.seg.weights, &seg_vm, "encoder", &cfg.seg.prefix, "seg")?;
+    let depth_vm = VarMap::new();
+    let depth = DepthNet::new(
+        &cfg.depth.model,
+        VarBuilder::from_varmap(&depth_vm, DType::F32, &dev),
+    )?;
+    let depth_file = load_prefixed(
+        &cfg.depth.weights,
+        &depth_vm,
+        "perception",
+        &cfg.depth.prefix,
+        "depth",
+    )?;
+    if let Some(v) = depth_file.metadata.get(MAX_DEPTH_KEY) {
+        let trained: f32 = v.parse().map_err(|_| {
+            Error::weights(
+                &cfg.depth.weights,
+                format!("metadata {MAX_DEPTH_KEY} = {v:?} is not a number"),
+            )
+        })?;
+        if trained != cfg.depth.max_depth_m {
+            return Err(Error::field(
+                config_path,
+                None,
+                "depth.max_depth_m",
+                format!(
+                    "{} but {} was trained with max_depth_m = {trained}",
+                    cfg.depth.max_depth_m,
+                    cfg.depth.weights.display()
+                ),
+            ));
+        }
+    }
+    let inputs = json!({
+        "seg": { "path": cfg.seg.weights, "prefix": cfg.seg.prefix, "sha256": seg_file.sha256 },
+        "depth": { "path": cfg.depth.weights, "prefix": cfg.depth.prefix, "sha256": depth_file.sha256 },
+    });
+    Ok(Producers {
+        seg,
+        depth,
+        seg_file,
+        depth_file,
+        inputs,
+    })
+}
+
+/// Sensor conditions of validation, in report order.
+pub const VAL_CONDITIONS: [&str; 4] = ["both", "depth_only", "rgb_only", "rgb_swapped"];
+
+struct FusionTask<'a> {
+    head: &'a FusionHead,
+    cache: &'a FeatureCache,
+    steer: &'a [f32],
+    train: &'a [usize],
+    val: &'a [usize],
+    injector: &'a FailureInjector,
+    /// Weights of `VAL_CONDITIONS` in the early-stopping loss.
+    mix: [f64; 4],
+    baseline: f64,
+    batch: usize,
+    dbuf: Vec<f32>,
+    ebuf: Vec<f32>,
+    dev: Device,
+}
+
+impl FusionTask<'_> {
+    fn loss(
+        &mut self,
+        pairs: &[(Row, Row)],
+        targets: &[usize],
+    ) -> Result<(Tensor, Option<Tensor>)> {
+        let (d, e) = self
+            .cache
+            .batch(pairs, &mut self.dbuf, &mut self.ebuf, &self.dev)?; // [B, 5], [B, 64]
+        let y: Vec<f32> = targets.iter().map(|&i| self.steer[i]).collect();
+        let y = Tensor::from_vec(y, (targets.len(), 1), &self.dev)?; // [B, 1]
+        let out = self.head.forward_with_aux(&d, &e)?;
+        Ok((huber(&out.steer, &y)?, out.multipliers))
+    }
+}
+
+impl Task for FusionTask<'_> {
+    fn batch_loss(&mut self, batch: &[usize], rng: &mut Rng) -> Result<Tensor> {
+        let n = self.train.len();
+        let mut pairs = Vec::with_capacity(batch.len());
+        let mut targets = Vec::with_capacity(batch.len());
+        for &p in batch {
+            let i = self.train[p];
+            let cond = self.injector.draw(rng, p, n)?;
+            pairs.push(match cond {
+                SensorCondition::Both => (Row::Sample(i), Row::Sample(i)),
+                SensorCondition::DepthBlank => (Row::Blank, Row::Sample(i)),
+                SensorCondition::RgbSwapped(j) => (Row::Sample(i), Row::Sample(self.train[j])),
+                SensorCondition::RgbBlank => (Row::Sample(i), Row::Blank),
+            });
+            targets.push(i);
+        }
+        Ok(self.loss(&pairs, &targets)?.0)
+    }
+
+    fn validate(&mut self) -> Result<Validation> {
+        let nv = self.val.len();
+        let mut metrics = Map::new();
+        let mut mixed = 0f64;
+        let mut log = Vec::new();
+        for (c, name) in VAL_CONDITIONS.iter().enumerate() {
+            let (mut sum, mut msum, mut mcount) = (0f64, [0f64; 2], 0usize);
+            let positions: Vec<usize> = (0..nv).collect();
+            for chunk in positions.chunks(self.batch) {
+                let pairs: Vec<(Row, Row)> = chunk
+                    .iter()
+                    .map(|&k| {
+                        let i = self.val[k];
+                        match c {
+                            0 => (Row::Sample(i), Row::Sample(i)),
+                            1 => (Row::Sample(i), Row::Blank),
+                            2 => (Row::Blank, Row::Sample(i)),
+                            // A fixed other validation sample: deterministic.
+                            _ => (Row::Sample(i), Row::Sample(self.val[(k + nv / 2) % nv])),
+                        }
+                    })
+                    .collect();
+                let targets: Vec<usize> = chunk.iter().map(|&k| self.val[k]).collect();
+                let (l, m) = self.loss(&pairs, &targets)?;
+                sum += f64::from(l.to_scalar::<f32>()?) * chunk.len() as f64;
+                if let Some(m) = m {
+                    let s = m.sum(0)?.to_vec1::<f32>()?; // [B, 2] -> [2]
+                    msum[0] += f64::from(s[0]);
+                    msum[1] += f64::from(s[1]);
+                    mcount += chunk.len();
+                }
+            }
+            let loss = sum / nv.max(1) as f64;
+            mixed += self.mix[c] * loss;
+            metrics.insert(format!("huber_{name}"), json!(loss));
+            if mcount > 0 {
+                metrics.insert(
+                    format!("multipliers_{name}"),
+                    json!([msum[0] / mcount as f64, msum[1] / mcount as f64]),
+                );
+            }
+            log.push(format!("{name} {:.2}", loss * 1e3));
+        }
+        metrics.insert("huber_mixture".into(), json!(mixed));
+        metrics.insert("baseline_mean_steer_huber".into(), json!(self.baseline));
+        Ok(Validation {
+            loss: mixed,
+            metrics,
+            log: format!("huber e-3: {}", log.join(" ")),
+        })
+    }
+}
+
+/// Weights of (both, depth only, RGB only, swapped) in the validation loss:
+/// the training mixture of the failure config.
+fn mixture(injector: &FailureInjector) -> [f64; 4] {
+    let f = injector.config();
+    let kinds = &f.rgb_failure_kinds;
+    let swap_share = match (
+        kinds.contains(&RgbFailureKind::Swap),
+        kinds.contains(&RgbFailureKind::Blank),
+    ) {
+        (true, true) => f.p_swap,
+        (true, false) => 1.0,
+        _ => 0.0,
+    };
+    let both = 1.0 - f.p_depth_blank - f.p_rgb_fail;
+    [
+        both,
+        f.p_rgb_fail * (1.0 - swap_share),
+        f.p_depth_blank,
+        f.p_rgb_fail * swap_share,
+    ]
+}
+
+/// Runs `fusion-train` with the config at `config_path`.
+pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
+    let cfg = FusionTrainConfig::load(config_path)?;
+    precheck(&cfg.run_dir, opts)?;
+    let injector = FailureInjector::new(cfg.failure.clone())
+        .map_err(|e| Error::field(config_path, None, "failure", e.to_string()))?;
+    let producers = load_producers(&cfg, config_path)?;
+    let ds = Dataset::open(&cfg.train_data)?;
+    check_image_size(&ds, cfg.seg.model.image_size)?;
+    check_image_size(&ds, cfg.depth.model.image_size)?;
+    let t0 = Instant::now();
+    let images = Images::load(
+        &ds,
+        Wanted {
+            rgb: true,
+            labels: None,
+            depth_max_m: Some(cfg.depth.max_depth_m),
+        },
+    )?;
+    let decode_s = t0.elapsed().as_secs_f64();
+    let dev = Device::Cpu;
+    let t1 = Instant::now();
+    let cache = extract_features(
+        &producers.seg,
+        &producers.depth,
+        &images,
+        cfg.extract_batch,
+        &dev,
+    )?;
+    let extract_s = t1.elapsed().as_secs_f64();
+    let seed = cfg.training.seed;
+    let split = split_by_episode(
+        &ds,
+        &images,
+        cfg.training.val_fraction,
+        &mut Rng::derive(seed, STREAM_SPLIT),
+    )?;
+    if split.train.len() < 2 {
+        return Err(Error::invalid(
+            ds.root(),
+            "fewer than 2 training samples: RGB swaps need another sample",
+        ));
+    }
+    println!(
+        "{STAGE:<6} {}: {} samples decoded in {decode_s:.1} s, features in {extract_s:.1} s ({:.0} samples/s); {} train, {} validation",
+        ds.root().display(),
+        images.n,
+        images.n as f64 / extract_s.max(1e-9),
+        split.train.len(),
+        split.val.len(),
+    );
+    let mean = split
+        .train
+        .iter()
+        .map(|&i| f64::from(images.steer[i]))
+        .sum::<f64>()
+        / split.train.len() as f64;
+    let val_steer: Vec<f32> = split.val.iter().map(|&i| images.steer[i]).collect();
+    let baseline = constant_huber(mean as f32, &val_steer);
+    let varmap = VarMap::new();
+    let head = FusionHead::new(
+        &cfg.head,
+        VarBuilder::from_varmap(&varmap, DType::F32, &dev),
+    )?;
+    init_pytorch_default(&varmap, &mut Rng::derive(seed, STREAM_INIT))?;
+    // Only the head's variables: the producers are frozen.
+    let mut opt = AdamW::from_varmap(&varmap, cfg.optimiser.clone())?;
+    let resolved =
+        serde_json::to_value(&cfg).map_err(|e| Error::Compute(format!("config to JSON: {e}")))?;
+    let mut run = prepare(&cfg.run_dir, STAGE, &resolved, config_path, opts)?;
+    run.metadata
+        .insert(INPUTS_KEY.to_string(), producers.inputs.to_string());
+    let mix = mixture(&injector);
+    let mut task = FusionTask {
+        head: &head,
+        cache: &cache,
+        steer: &images.steer,
+        train: &split.train,
+        val: &split.val,
+        injector: &injector,
+        mix,
+        baseline,
+        batch: cfg.training.batch_size,
+        dbuf: Vec::new(),
+        ebuf: Vec::new(),
+        dev,
+    };
+    let outcome = epoch::run(
+        LoopSpec {
+            stage: STAGE,
+            cfg: &cfg.training,
+            run_dir: &run.path,
+            varmap: &varmap,
+            opt: &mut opt,
+            n_train: split.train.len(),
+            resume: run.resume.clone(),
+            stop_after: opts.stop_after,
+            weights_metadata: run.metadata.clone(),
+        },
+        &mut task,
+    )?;
+    if outcome.interrupted {
+        return Ok(FusionOutcome {
+            weights: None,
+            val: Map::new(),
+        });
+    }
+    crate::train::load_weights_strict(&outcome.best_path, &varmap)?;
+    let val = task.validate()?;
+    let out = run.write_output(&outcome.best_path, &varmap, OUTPUT_FILE, &[])?;
+    write_json(
+        &run.path.join(epoch::METRICS_FILE),
+        &json!({
+            "stage": STAGE,
+            "status": "done",
+            "mode": cfg.head.mode,
+            "weights": out,
+            "inputs": producers.inputs,
+            "train_samples": split.train.len(),
+            "val_samples": split.val.len(),
+            "val_episodes": split.val_episodes,
+            "feature_extraction_s": extract_s,
+            "best_epoch": outcome.history.best_epoch,
+            "stopped_early": outcome.history.stopped_early,
+            "val": { "loss": val.loss, "metrics": val.metrics },
+            "history": outcome.history,
+        }),
+    )?;
+    println!(
+        "{STAGE:<6} best epoch {}: val {} (mean-steer baseline {:.2}e-3)",
+        outcome.history.best_epoch,
+        val.log,
+        baseline * 1e3
+    );
+    println!("{STAGE:<6} wrote {}", out.display());
+    Ok(FusionOutcome {
+        weights: Some(out),
+        val: val.metrics,
+    })
+}

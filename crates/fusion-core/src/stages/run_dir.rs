@@ -1,0 +1,131 @@
+//! The run folder of a training stage (config key `run_dir`):
+//!
+//! ```text
+//! <run_dir>/config.json              resolved config, written before training starts
+//! <run_dir>/checkpoint.safetensors   after every epoch (train::epoch)
+//! <run_dir>/best.safetensors         best validation epoch so far
+//! <run_dir>/metrics.json             per-epoch curves; the stage's summary at the end
+//! <run_dir>/<stage>.safetensors      the stage's output (best weights), written last
+//! ```
+//!
+//! Nothing is created before every input has been read and checked, so a
+//! refused run leaves no folder behind. Every file is written atomically.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::Device;
+use candle_nn::VarMap;
+
+use crate::error::{Error, Result};
+use crate::train::checkpoint::{load_checkpoint, load_weights_strict, save_weights, Checkpoint};
+use crate::train::epoch::{write_json, CHECKPOINT_FILE, CONFIG_FILE};
+use crate::train::frozen::{CONFIG_KEY, STAGE_KEY};
+
+/// Options of a run besides its config (command-line flags).
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Continue from `<run_dir>/checkpoint.safetensors`.
+    pub resume: bool,
+    /// Exit after this many completed epochs, as if killed (for testing resume).
+    pub stop_after: Option<u64>,
+}
+
+/// A prepared run folder.
+pub struct RunDir {
+    pub path: PathBuf,
+    /// The checkpoint to continue from, with `--resume`.
+    pub resume: Option<Checkpoint>,
+    /// Metadata of every weight file of this run: stage and resolved config.
+    pub metadata: HashMap<String, String>,
+}
+
+/// The cheap part of [`prepare`], run before any slow input is read: refuses
+/// a non-empty run folder without `--resume`, and `--resume` without a checkpoint.
+pub fn precheck(run_dir: &Path, opts: &RunOptions) -> Result<()> {
+    let ck = run_dir.join(CHECKPOINT_FILE);
+    if opts.resume {
+        if !ck.is_file() {
+            return Err(Error::invalid(
+                &ck,
+                "missing: nothing to resume (run without --resume to start)",
+            ));
+        }
+    } else {
+        let non_empty = std::fs::read_dir(run_dir)
+            .map(|mut d| d.next().is_some())
+            .unwrap_or(false);
+        if non_empty || run_dir.is_file() {
+            return Err(Error::AlreadyExists {
+                path: run_dir.to_path_buf(),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Creates (or, with `--resume`, reopens) the run folder of `stage` whose
+/// resolved config is `resolved`; `config_path` names the TOML in errors.
+pub fn prepare(
+    run_dir: &Path,
+    stage: &str,
+    resolved: &serde_json::Value,
+    config_path: &Path,
+    opts: &RunOptions,
+) -> Result<RunDir> {
+    let config_json = run_dir.join(CONFIG_FILE);
+    let ck = run_dir.join(CHECKPOINT_FILE);
+    precheck(run_dir, opts)?;
+    let resume = if opts.resume {
+        let started: serde_json::Value = std::fs::read_to_string(&config_json)
+            .map_err(|e| Error::io(&config_json, e))
+            .and_then(|t| {
+                serde_json::from_str(&t)
+                    .map_err(|e| Error::invalid(&config_json, format!("not JSON: {e}")))
+            })?;
+        if &started != resolved {
+            return Err(Error::invalid(
+                config_path,
+                format!(
+                    "differs from {}, the config the run started with; a run resumes with its own config",
+                    config_json.display()
+                ),
+            ));
+        }
+        Some(load_checkpoint(&ck, &Device::Cpu)?)
+    } else {
+        std::fs::create_dir_all(run_dir).map_err(|e| Error::io(run_dir, e))?;
+        write_json(&config_json, resolved)?;
+        None
+    };
+    let metadata = HashMap::from([
+        (STAGE_KEY.to_string(), stage.to_string()),
+        (CONFIG_KEY.to_string(), resolved.to_string()),
+    ]);
+    Ok(RunDir {
+        path: run_dir.to_path_buf(),
+        resume,
+        metadata,
+    })
+}
+
+impl RunDir {
+    /// Loads the best weights into `varmap` and writes them as `file_name`
+    /// with this run's metadata plus `extra`. Returns the written path.
+    pub fn write_output(
+        &self,
+        best: &Path,
+        varmap: &VarMap,
+        file_name: &str,
+        extra: &[(&str, String)],
+    ) -> Result<PathBuf> {
+        load_weights_strict(best, varmap)?;
+        let mut md = self.metadata.clone();
+        for (k, v) in extra {
+            md.insert((*k).to_string(), v.clone());
+        }
+        let out = self.path.join(file_name);
+        save_weights(&out, varmap, md)?;
+        Ok(out)
+    }
+}
