@@ -10,8 +10,20 @@ pub fn finish(result: anyhow::Result<()>) -> ExitCode {
     match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
-            let chain: Vec<String> = err.chain().map(|c| c.to_string()).collect();
-            eprintln!("error: {}", chain.join(": "));
+            // A cause whose text the message already shows (an io::Error
+            // inside "path: No such file ...") is not repeated.
+            let mut line = String::new();
+            for cause in err.chain() {
+                let text = cause.to_string();
+                if line.contains(&text) {
+                    continue;
+                }
+                if !line.is_empty() {
+                    line.push_str(": ");
+                }
+                line.push_str(&text);
+            }
+            eprintln!("error: {}", fusion_core::error::one_line(&line));
             ExitCode::FAILURE
         }
     }

@@ -1,0 +1,38 @@
+//! `fusion-train --config <toml> [--resume]`: Stage 3: train a fusion head over the frozen seg encoder and depth perception.
+//! The logic lives in `fusion_core::stages::fusion`.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Parser;
+use fusion_core::stages::{fusion, RunOptions};
+
+#[derive(Parser)]
+#[command(
+    version,
+    about = "Stage 3: train a fusion head over the frozen seg encoder and depth perception."
+)]
+struct Args {
+    /// Stage config (TOML), e.g. configs/quick/fusion-conditional.toml.
+    #[arg(long)]
+    config: PathBuf,
+    /// Continue from <run_dir>/checkpoint.safetensors.
+    #[arg(long)]
+    resume: bool,
+    /// Exit after this many completed epochs, as if killed (for testing --resume).
+    #[arg(long, value_name = "EPOCHS")]
+    stop_after: Option<u64>,
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    let opts = RunOptions {
+        resume: args.resume,
+        stop_after: args.stop_after,
+    };
+    fusion_cli::finish(
+        fusion::run(&args.config, &opts)
+            .map(|_| ())
+            .map_err(Into::into),
+    )
+}

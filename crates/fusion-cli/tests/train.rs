@@ -1,0 +1,524 @@
+//! The training stages end to end, through their binaries, on tiny datasets
+//! recorded by the simulator inside the test: outputs and their tensor-name
+//! contract, resume equals an uninterrupted run (file bytes), frozen producers
+//! untouched by fusion-train, and one test per kind of bad input (exit code 1,
+//! one stderr line naming the file and field, no output written).
+
+mod common;
+
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use common::{assert_one_line_error, repo_root, run, write, write_dataset};
+use fusion_sim::Weather;
+
+const SEG: &str = env!("CARGO_BIN_EXE_seg-train");
+const DEPTH: &str = env!("CARGO_BIN_EXE_depth-train");
+const FUSION: &str = env!("CARGO_BIN_EXE_fusion-train");
+
+/// A dataset and trained seg / depth runs shared by the tests of this binary.
+struct Fixture {
+    _dir: tempfile::TempDir,
+    root: PathBuf,
+    data: PathBuf,
+    seg: PathBuf,
+    depth: PathBuf,
+}
+
+fn labels() -> String {
+    repo_root()
+        .join("configs/labels/carla-0.8.toml")
+        .display()
+        .to_string()
+}
+
+fn seg_toml(data: &Path, run_dir: &Path, epochs: u64) -> String {
+    format!(
+        "run_dir = {:?}\ntrain_data = {:?}\nlabels = {:?}\n[training]\nepochs = {epochs}\nbatch_size = 8\nval_fraction = 0.34\n",
+        run_dir,
+        data,
+        labels()
+    )
+}
+
+fn depth_toml(data: &Path, run_dir: &Path, epochs: u64) -> String {
+    format!(
+        "run_dir = {:?}\ntrain_data = {:?}\nmax_depth_m = 50.0\n[training]\nepochs = {epochs}\nbatch_size = 4\nval_fraction = 0.34\npatience = 0\n",
+        run_dir, data
+    )
+}
+
+fn fusion_toml(f: &Fixture, run_dir: &Path, mode: &str, epochs: u64, extra: &str) -> String {
+    format!(
+        "run_dir = {:?}\ntrain_data = {:?}\n{extra}\n[seg]\nweights = {:?}\n[depth]\nweights = {:?}\n[head]\nmode = {mode:?}\n[training]\nepochs = {epochs}\nbatch_size = 4\nval_fraction = 0.34\npatience = 0\n",
+        run_dir,
+        f.data,
+        f.seg.join("seg.safetensors"),
+        f.depth.join("depth.safetensors")
+    )
+}
+
+fn ok(out: &std::process::Output) {
+    assert!(
+        out.status.success(),
+        "stdout: {}\nstderr: {}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+fn fixture() -> &'static Fixture {
+    static F: OnceLock<Fixture> = OnceLock::new();
+    F.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().to_path_buf();
+        let data = root.join("train");
+        write_dataset(&data, Weather::ClearNoon, 3, 8, 5);
+        let seg = root.join("runs/seg");
+        let cfg = write(&root.join("seg.toml"), &seg_toml(&data, &seg, 1));
+        ok(&run(SEG, &["--config", &cfg]));
+        let depth = root.join("runs/depth");
+        let cfg = write(&root.join("depth.toml"), &depth_toml(&data, &depth, 2));
+        ok(&run(DEPTH, &["--config", &cfg]));
+        Fixture {
+            _dir: dir,
+            root,
+            data,
+            seg,
+            depth,
+        }
+    })
+}
+
+/// `name [shape]` of every tensor of a safetensors file, sorted.
+fn tensor_list(path: &Path) -> Vec<String> {
+    let bytes = fs::read(path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut v: Vec<String> = st
+        .tensors()
+        .iter()
+        .map(|(n, t)| format!("{n} {:?}", t.shape()))
+        .collect();
+    v.sort();
+    v
+}
+
+fn metadata(path: &Path) -> std::collections::HashMap<String, String> {
+    let bytes = fs::read(path).unwrap();
+    let (_, m) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    m.metadata().clone().unwrap_or_default()
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn seg_output_has_the_contract_names_and_reports_iou() {
+    let f = fixture();
+    let list = tensor_list(&f.seg.join("seg.safetensors"));
+    let want = [
+        "decoder.deconv1.bias [64]",
+        "decoder.deconv1.weight [128, 64, 4, 4]",
+        "decoder.deconv2.bias [32]",
+        "decoder.deconv2.weight [64, 32, 4, 4]",
+        "decoder.deconv3.bias [16]",
+        "decoder.deconv3.weight [32, 16, 4, 4]",
+        "decoder.deconv4.bias [8]",
+        "decoder.deconv4.weight [16, 8, 4, 4]",
+        "decoder.fc.bias [8192]",
+        "decoder.fc.weight [8192, 64]",
+        "encoder.conv1.bias [16]",
+        "encoder.conv1.weight [16, 3, 4, 4]",
+        "encoder.conv2.bias [32]",
+        "encoder.conv2.weight [32, 16, 4, 4]",
+        "encoder.conv3.bias [64]",
+        "encoder.conv3.weight [64, 32, 4, 4]",
+        "encoder.conv4.bias [128]",
+        "encoder.conv4.weight [128, 64, 4, 4]",
+        "encoder.fc.bias [64]",
+        "encoder.fc.weight [64, 8192]",
+    ];
+    assert_eq!(list, want);
+    assert_eq!(
+        metadata(&f.seg.join("seg.safetensors"))["fusion.stage"],
+        "seg"
+    );
+    let m = json(&f.seg.join("metrics.json"));
+    assert_eq!(m["status"], "done");
+    let miou = m["val"]["metrics"]["miou"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&miou));
+    assert!(m["val"]["metrics"]["iou"]["road"].is_number());
+    assert_eq!(m["history"]["epochs"].as_array().unwrap().len(), 1);
+    for file in ["config.json", "checkpoint.safetensors", "best.safetensors"] {
+        assert!(f.seg.join(file).is_file(), "{file}");
+    }
+}
+
+#[test]
+fn depth_output_has_the_contract_names_and_reports_the_baseline() {
+    let f = fixture();
+    let list = tensor_list(&f.depth.join("depth.safetensors"));
+    let want = [
+        "control.fc1.bias [10]",
+        "control.fc1.weight [10, 5]",
+        "control.fc2.bias [1]",
+        "control.fc2.weight [1, 10]",
+        "perception.conv1.bias [5]",
+        "perception.conv1.weight [5, 1, 5, 5]",
+        "perception.conv2.bias [5]",
+        "perception.conv2.weight [5, 5, 5, 5]",
+        "perception.conv3.bias [5]",
+        "perception.conv3.weight [5, 5, 5, 5]",
+    ];
+    assert_eq!(list, want);
+    let md = metadata(&f.depth.join("depth.safetensors"));
+    assert_eq!(md["fusion.stage"], "depth");
+    assert_eq!(md["fusion.max_depth_m"], "50");
+    let m = json(&f.depth.join("metrics.json"));
+    assert!(m["val"]["metrics"]["huber"].is_number());
+    assert!(m["val"]["metrics"]["baseline_mean_steer_huber"].is_number());
+}
+
+#[test]
+fn depth_resume_gives_the_same_bytes_as_an_uninterrupted_run() {
+    let f = fixture();
+    let dir = tempfile::tempdir_in(&f.root).unwrap();
+    let run_dir = dir.path().join("run");
+    let cfg = write(
+        &dir.path().join("d.toml"),
+        &depth_toml(&f.data, &run_dir, 3),
+    );
+    ok(&run(DEPTH, &["--config", &cfg]));
+    let full = fs::read(run_dir.join("depth.safetensors")).unwrap();
+    fs::rename(&run_dir, dir.path().join("full")).unwrap();
+    ok(&run(DEPTH, &["--config", &cfg, "--stop-after", "1"]));
+    assert!(run_dir.join("checkpoint.safetensors").is_file());
+    assert!(!run_dir.join("depth.safetensors").exists());
+    ok(&run(
+        DEPTH,
+        &["--config", &cfg, "--resume", "--stop-after", "2"],
+    ));
+    ok(&run(DEPTH, &["--config", &cfg, "--resume"]));
+    assert!(fs::read(run_dir.join("depth.safetensors")).unwrap() == full);
+    let m = json(&run_dir.join("metrics.json"));
+    assert_eq!(m["history"]["epochs"].as_array().unwrap().len(), 3);
+}
+
+#[test]
+fn fusion_resume_is_bit_identical_and_producers_stay_untouched() {
+    let f = fixture();
+    let seg_file = f.seg.join("seg.safetensors");
+    let depth_file = f.depth.join("depth.safetensors");
+    let (seg_before, depth_before) = (fs::read(&seg_file).unwrap(), fs::read(&depth_file).unwrap());
+    let dir = tempfile::tempdir_in(&f.root).unwrap();
+    let run_dir = dir.path().join("run");
+    let cfg = write(
+        &dir.path().join("f.toml"),
+        &fusion_toml(f, &run_dir, "conditional", 4, ""),
+    );
+    ok(&run(FUSION, &["--config", &cfg]));
+    let out = run_dir.join("fusion.safetensors");
+    let full = fs::read(&out).unwrap();
+    fs::rename(&run_dir, dir.path().join("full")).unwrap();
+    ok(&run(FUSION, &["--config", &cfg, "--stop-after", "2"]));
+    ok(&run(FUSION, &["--config", &cfg, "--resume"]));
+    assert!(fs::read(&out).unwrap() == full, "resumed != uninterrupted");
+    assert!(
+        fs::read(&seg_file).unwrap() == seg_before,
+        "seg.safetensors changed"
+    );
+    assert!(
+        fs::read(&depth_file).unwrap() == depth_before,
+        "depth.safetensors changed"
+    );
+    // Provenance: the sha256 of each frozen input.
+    let md = metadata(&out);
+    let inputs: serde_json::Value = serde_json::from_str(&md["fusion.inputs"]).unwrap();
+    use sha2::Digest;
+    let hex = |b: &[u8]| {
+        sha2::Sha256::digest(b)
+            .iter()
+            .map(|x| format!("{x:02x}"))
+            .collect::<String>()
+    };
+    assert_eq!(inputs["seg"]["sha256"], hex(&seg_before));
+    assert_eq!(inputs["depth"]["sha256"], hex(&depth_before));
+    assert_eq!(md["fusion.stage"], "fusion");
+    let m = json(&run_dir.join("metrics.json"));
+    for k in [
+        "huber_both",
+        "huber_depth_only",
+        "huber_rgb_only",
+        "huber_rgb_swapped",
+    ] {
+        assert!(m["val"]["metrics"][k].is_number(), "{k}");
+    }
+}
+
+#[test]
+fn fusion_heads_have_the_contract_names() {
+    let f = fixture();
+    let cases: [(&str, &[&str]); 4] = [
+        (
+            "conditional",
+            &[
+                "conditional.fc1.bias [10]",
+                "conditional.fc1.weight [10, 69]",
+                "conditional.fc2.bias [1]",
+                "conditional.fc2.weight [1, 10]",
+                "control.fc1.bias [10]",
+                "control.fc1.weight [10, 70]",
+            ],
+        ),
+        (
+            "multiplier",
+            &[
+                "control.fc1.bias [10]",
+                "control.fc1.weight [10, 69]",
+                "multiplier.depth.bias [1]",
+                "multiplier.depth.weight [1, 5]",
+                "multiplier.embedding.bias [1]",
+                "multiplier.embedding.weight [1, 64]",
+            ],
+        ),
+        (
+            "naive",
+            &["control.fc1.bias [10]", "control.fc1.weight [10, 69]"],
+        ),
+        (
+            "weighted-sum",
+            &[
+                "control.fc1.bias [10]",
+                "control.fc1.weight [10, 16]",
+                "gate.bias [2]",
+                "gate.weight [2, 32]",
+                "project.depth.bias [16]",
+                "project.depth.weight [16, 5]",
+                "project.embedding.bias [16]",
+                "project.embedding.weight [16, 64]",
+            ],
+        ),
+    ];
+    for (mode, names) in cases {
+        let dir = tempfile::tempdir_in(&f.root).unwrap();
+        let run_dir = dir.path().join("run");
+        let cfg = write(
+            &dir.path().join("f.toml"),
+            &fusion_toml(f, &run_dir, mode, 1, ""),
+        );
+        ok(&run(FUSION, &["--config", &cfg]));
+        let mut want: Vec<String> = names.iter().map(|s| s.to_string()).collect();
+        want.extend([
+            "control.fc2.bias [1]".into(),
+            "control.fc2.weight [1, 10]".into(),
+        ]);
+        want.sort();
+        assert_eq!(
+            tensor_list(&run_dir.join("fusion.safetensors")),
+            want,
+            "{mode}"
+        );
+    }
+}
+
+#[test]
+fn same_config_same_weights() {
+    let f = fixture();
+    let dir = tempfile::tempdir_in(&f.root).unwrap();
+    let mut files = Vec::new();
+    for name in ["a", "b"] {
+        let run_dir = dir.path().join("run");
+        let cfg = write(
+            &dir.path().join("f.toml"),
+            &fusion_toml(f, &run_dir, "multiplier", 2, ""),
+        );
+        ok(&run(FUSION, &["--config", &cfg]));
+        files.push(fs::read(run_dir.join("fusion.safetensors")).unwrap());
+        fs::rename(&run_dir, dir.path().join(name)).unwrap();
+    }
+    assert!(files[0] == files[1], "same config, different weights");
+}
+
+// ---- bad input: one line naming file and field, exit 1, nothing written ----
+
+/// Runs `bin` on config text `toml` and checks the refusal.
+fn refused(bin: &str, toml: &str, run_dir: &Path, wanted: &[&str]) -> String {
+    let dir = run_dir.parent().unwrap();
+    let cfg = write(&dir.join("bad.toml"), toml);
+    let out = run(bin, &["--config", &cfg]);
+    let line = assert_one_line_error(&out, wanted);
+    assert!(!run_dir.exists(), "{} was created", run_dir.display());
+    line
+}
+
+fn scratch() -> (tempfile::TempDir, PathBuf) {
+    let dir = tempfile::tempdir_in(&fixture().root).unwrap();
+    let run_dir = dir.path().join("run");
+    (dir, run_dir)
+}
+
+#[test]
+fn unknown_config_key_is_refused() {
+    let f = fixture();
+    let (_d, run_dir) = scratch();
+    let toml = depth_toml(&f.data, &run_dir, 1).replace("[training]\n", "[training]\nepoch = 3\n");
+    refused(
+        DEPTH,
+        &toml,
+        &run_dir,
+        &["bad.toml line 5", "unknown field `epoch`"],
+    );
+    let toml = seg_toml(&f.data, &run_dir, 1) + "colour = 1\n";
+    refused(SEG, &toml, &run_dir, &["bad.toml line", "colour"]);
+}
+
+#[test]
+fn out_of_range_setting_names_the_field() {
+    let f = fixture();
+    let (_d, run_dir) = scratch();
+    let toml = depth_toml(&f.data, &run_dir, 1).replace("batch_size = 4", "batch_size = 0");
+    refused(DEPTH, &toml, &run_dir, &["bad.toml", "training.batch_size"]);
+    let toml = fusion_toml(f, &run_dir, "naive", 1, "") + "[failure]\np_depth_blank = 0.8\n";
+    refused(
+        FUSION,
+        &toml,
+        &run_dir,
+        &["bad.toml", "failure.p_rgb_fail", "exceeds 1"],
+    );
+}
+
+#[test]
+fn missing_weights_file_is_refused() {
+    let f = fixture();
+    let (_d, run_dir) = scratch();
+    let toml = fusion_toml(f, &run_dir, "conditional", 1, "")
+        .replace("runs/seg/seg.safetensors", "runs/seg/nope.safetensors");
+    refused(
+        FUSION,
+        &toml,
+        &run_dir,
+        &["nope.safetensors", "No such file"],
+    );
+}
+
+#[test]
+fn weights_of_the_wrong_stage_are_refused() {
+    let f = fixture();
+    let (_d, run_dir) = scratch();
+    let seg = f.seg.join("seg.safetensors").display().to_string();
+    let depth = f.depth.join("depth.safetensors").display().to_string();
+    let swapped = fusion_toml(f, &run_dir, "conditional", 1, "")
+        .replace(&seg, "SEG")
+        .replace(&depth, &seg)
+        .replace("SEG", &depth);
+    let line = refused(FUSION, &swapped, &run_dir, &[]);
+    assert!(
+        line.contains(&format!(
+            "{depth}: not a seg-train output (it is a depth-train output): missing tensor encoder.conv1.weight"
+        )),
+        "{line}"
+    );
+}
+
+#[test]
+fn tensor_of_the_wrong_shape_is_refused() {
+    let f = fixture();
+    let (_d, run_dir) = scratch();
+    let toml = fusion_toml(f, &run_dir, "naive", 1, "") + "[seg.model]\nembedding_dim = 32\n";
+    let toml = toml.replace("[head]\n", "[head]\nembedding_dim = 32\n");
+    refused(
+        FUSION,
+        &toml,
+        &run_dir,
+        &[
+            "seg.safetensors",
+            "tensor encoder.fc.weight has shape [64, 8192]",
+            "expects [32, 8192]",
+        ],
+    );
+}
+
+#[test]
+fn dataset_of_the_wrong_image_size_is_refused() {
+    let (d, run_dir) = scratch();
+    let data = d.path().join("small");
+    // A 64x64 dataset: copy the fixture's dataset.json with another camera size.
+    let mut spec = fusion_core::data::DatasetSpec::new(
+        "test",
+        fusion_sim::TagSet::Carla08,
+        fusion_sim::CameraSpec {
+            width: 64,
+            height: 64,
+            ..Default::default()
+        },
+        Weather::ClearNoon,
+    );
+    spec.seed = None;
+    let w = fusion_core::data::DatasetWriter::create(&data, spec).unwrap();
+    let mut ep = w.episode("0000").unwrap();
+    let frame = fusion_sim::Frame::new(64, 64);
+    let pose = fusion_core::data::Pose {
+        x: 0.0,
+        y: 0.0,
+        z: 0.0,
+        yaw_deg: 0.0,
+    };
+    let m = fusion_core::data::Measurement::new(0, 0.0, 0.5, 0.0, 5.0, Weather::ClearNoon, pose);
+    ep.write_frame(&frame, &m).unwrap();
+    let info = ep.finish().unwrap();
+    w.finish(vec![info]).unwrap();
+    let toml = depth_toml(&data, &run_dir, 1);
+    refused(
+        DEPTH,
+        &toml,
+        &run_dir,
+        &[
+            "small/dataset.json",
+            "field \"camera\"",
+            "expected 128x128 images, found 64x64",
+        ],
+    );
+}
+
+#[test]
+fn nan_steering_is_refused() {
+    let (d, run_dir) = scratch();
+    let data = d.path().join("nan");
+    write_dataset(&data, Weather::ClearNoon, 2, 3, 9);
+    let path = data.join("episodes/0001/measurements.jsonl");
+    let text = fs::read_to_string(&path).unwrap();
+    let mut lines: Vec<String> = text.lines().map(String::from).collect();
+    let l = &lines[1];
+    let start = l.find("\"steer\":").unwrap() + 8;
+    let end = start + l[start..].find(',').unwrap();
+    lines[1] = format!("{}NaN{}", &l[..start], &l[end..]);
+    fs::write(&path, lines.join("\n") + "\n").unwrap();
+    refused(
+        DEPTH,
+        &depth_toml(&data, &run_dir, 1),
+        &run_dir,
+        &["0001/measurements.jsonl line 2", "field \"steer\"", "NaN"],
+    );
+}
+
+#[test]
+fn existing_run_dir_and_resume_without_checkpoint_are_refused() {
+    let f = fixture();
+    let (d, run_dir) = scratch();
+    // A finished run's folder is not overwritten.
+    let toml = seg_toml(&f.data, &f.seg, 1);
+    let cfg = write(&d.path().join("again.toml"), &toml);
+    assert_one_line_error(
+        &run(SEG, &["--config", &cfg]),
+        &["runs/seg", "already exists"],
+    );
+    let toml = depth_toml(&f.data, &run_dir, 1);
+    let cfg = write(&d.path().join("r.toml"), &toml);
+    assert_one_line_error(
+        &run(DEPTH, &["--config", &cfg, "--resume"]),
+        &["run/checkpoint.safetensors", "nothing to resume"],
+    );
+    assert!(!run_dir.exists());
+}
