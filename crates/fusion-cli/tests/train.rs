@@ -522,3 +522,42 @@ fn existing_run_dir_and_resume_without_checkpoint_are_refused() {
     );
     assert!(!run_dir.exists());
 }
+
+#[test]
+fn shipped_configs_parse_strictly_and_every_key_is_commented() {
+    use fusion_core::config::{
+        depth::DepthTrainConfig, fusion::FusionTrainConfig, seg::SegTrainConfig,
+    };
+    let mut n = 0;
+    for profile in ["ci", "quick", "paper"] {
+        let dir = repo_root().join("configs").join(profile);
+        for entry in fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            let name = path.file_name().unwrap().to_string_lossy().to_string();
+            let loaded = match name.as_str() {
+                "seg.toml" => SegTrainConfig::load(&path).map(|_| ()),
+                "depth.toml" => DepthTrainConfig::load(&path).map(|_| ()),
+                n if n.starts_with("fusion-") => FusionTrainConfig::load(&path).map(|_| ()),
+                _ => continue,
+            };
+            loaded.unwrap_or_else(|e| panic!("{e}"));
+            let text = fs::read_to_string(&path).unwrap();
+            let mut prev_comment = false;
+            for (i, line) in text.lines().enumerate() {
+                let t = line.trim();
+                let is_key = !t.is_empty() && !t.starts_with('#') && !t.starts_with('[');
+                if is_key {
+                    assert!(
+                        t.contains('#') || prev_comment,
+                        "{} line {}: key without a comment: {t}",
+                        path.display(),
+                        i + 1
+                    );
+                }
+                prev_comment = t.starts_with('#');
+            }
+            n += 1;
+        }
+    }
+    assert_eq!(n, 18);
+}
