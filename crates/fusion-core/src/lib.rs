@@ -6,8 +6,9 @@
 //!   and the label remap tables.
 //! - [`models`]: the segmentation net, the depth control net and the fusion heads.
 //! - [`ops`]: candle custom ops of the project's own (max-pool with a correct backward).
-//! - [`stages`]: one `run` per pipeline stage (datagen, ...).
-//! - [`train`]: optimiser, losses, checkpoints, sensor-failure injection.
+//! - [`train`]: optimiser, losses, checkpoints, sensor-failure injection, the
+//!   shared epoch loop, in-memory data and the feature cache.
+//! - [`stages`]: one `run` per pipeline stage binary (datagen, seg, depth, fusion).
 //! - [`eval`]: metrics, closed-loop driving, figures.
 //! - [`error`]: the project's error type; every message is one line naming the file.
 

@@ -1,3 +1,15 @@
-//! The pipeline's stages, one function each; the binaries are thin wrappers.
+//! The pipeline's stages, one per binary: `run(config, options) -> outcome`.
+//!
+//! - [`datagen`]: `datagen`, datasets from the built-in simulator.
+//! - [`seg`]: `seg-train`, the segmentation encoder-decoder.
+//! - [`depth`]: `depth-train`, the depth control net.
+//! - [`fusion`]: `fusion-train`, a fusion head over the frozen producers.
+//! - [`run_dir`]: the run folder every training stage writes, and the options of a run.
 
 pub mod datagen;
+pub mod depth;
+pub mod fusion;
+pub mod run_dir;
+pub mod seg;
+
+pub use run_dir::RunOptions;
