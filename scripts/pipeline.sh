@@ -17,16 +17,33 @@ cargo build --release --locked --bins
 bin=target/release
 started=$(date +%s)
 
-stage() { echo "== $* =="; }
+stage() { echo; echo "== $1 ($(( $(date +%s) - started )) s) =="; }
+
+if [ "$force" = --force ]; then
+  # Everything this profile trains (its data too, except committed fixtures).
+  rm -rf -- "runs/$profile"
+  if [ "$profile" != ci ]; then
+    rm -rf -- "$(sed -n 's/^output = "\(.*\)"/\1/p' "$configs/datagen.toml")"
+  fi
+fi
 
 # Stage 0: data. The ci profile trains on the committed fixtures.
 if [ "$profile" != ci ]; then
   stage datagen
-  if [ "$force" = --force ]; then
-    out=$(sed -n 's/^output = "\(.*\)"/\1/p' "$configs/datagen.toml")
-    rm -rf -- "$out"
-  fi
   "$bin/datagen" --config "$configs/datagen.toml" --reuse
 fi
 
+# Stages 1 and 2: the producers, trained independently.
+stage seg-train
+"$bin/seg-train" --config "$configs/seg.toml" --reuse
+stage depth-train
+"$bin/depth-train" --config "$configs/depth.toml" --reuse
+
+# Stage 3: every fusion head of the profile, on the frozen producers.
+for cfg in "$configs"/fusion-*.toml; do
+  stage "fusion-train $(basename "$cfg" .toml)"
+  "$bin/fusion-train" --config "$cfg" --reuse
+done
+
+echo
 echo "pipeline ($profile) finished in $(( $(date +%s) - started )) s"

@@ -17,8 +17,12 @@ struct Args {
     #[arg(long)]
     config: PathBuf,
     /// Continue from <run_dir>/checkpoint.safetensors.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "reuse")]
     resume: bool,
+    /// Do nothing if the run folder already holds this stage's output from
+    /// this same config (for pipelines); refuse one from another config.
+    #[arg(long)]
+    reuse: bool,
     /// Exit after this many completed epochs, as if killed (for testing --resume).
     #[arg(long, value_name = "EPOCHS")]
     stop_after: Option<u64>,
@@ -30,9 +34,12 @@ fn main() -> ExitCode {
         resume: args.resume,
         stop_after: args.stop_after,
     };
-    fusion_cli::finish(
-        seg::run(&args.config, &opts)
-            .map(|_| ())
-            .map_err(Into::into),
-    )
+    fusion_cli::finish((|| {
+        if args.reuse && seg::up_to_date(&args.config)? {
+            println!("{}: up to date", args.config.display());
+            return Ok(());
+        }
+        seg::run(&args.config, &opts)?;
+        Ok(())
+    })())
 }

@@ -246,6 +246,43 @@ fn mixture(injector: &FailureInjector) -> [f64; 4] {
     ]
 }
 
+/// Whether the run folder already holds a head trained from the same config
+/// *and* from the same frozen producer files (their sha256 is compared with
+/// the one recorded in the output).
+pub fn up_to_date(config_path: &Path) -> Result<bool> {
+    let cfg = FusionTrainConfig::load(config_path)?;
+    let resolved =
+        serde_json::to_value(&cfg).map_err(|e| Error::Compute(format!("config to JSON: {e}")))?;
+    if !super::run_dir::is_current(&cfg.run_dir, OUTPUT_FILE, &resolved)? {
+        return Ok(false);
+    }
+    let out = cfg.run_dir.join(OUTPUT_FILE);
+    let bytes = std::fs::read(&out).map_err(|e| Error::io(&out, e))?;
+    let recorded: Value = safetensors::SafeTensors::read_metadata(&bytes)
+        .ok()
+        .and_then(|(_, m)| {
+            m.metadata()
+                .as_ref()
+                .and_then(|md| md.get(INPUTS_KEY).cloned())
+        })
+        .and_then(|text| serde_json::from_str(&text).ok())
+        .unwrap_or(Value::Null);
+    for (role, path) in [("seg", &cfg.seg.weights), ("depth", &cfg.depth.weights)] {
+        let now = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        if recorded[role]["sha256"].as_str()
+            != Some(crate::train::frozen::sha256_hex(&now).as_str())
+        {
+            // The producer was retrained: this head is stale, and retraining it
+            // needs the folder cleared.
+            return Err(Error::invalid(
+                &cfg.run_dir,
+                format!("was trained on another {}; remove it or rerun with scripts/pipeline.sh --force", path.display()),
+            ));
+        }
+    }
+    Ok(true)
+}
+
 /// Runs `fusion-train` with the config at `config_path`.
 pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
     let cfg = FusionTrainConfig::load(config_path)?;

@@ -31,6 +31,36 @@ pub struct RunOptions {
     pub stop_after: Option<u64>,
 }
 
+/// For pipelines (`--reuse`): whether `run_dir` already holds a finished
+/// `output` trained from exactly `resolved`. `Ok(false)` when the folder is
+/// absent or empty; an error when it holds something else (another config,
+/// or an unfinished run), which only the user may remove.
+pub fn is_current(run_dir: &Path, output: &str, resolved: &serde_json::Value) -> Result<bool> {
+    let non_empty = std::fs::read_dir(run_dir)
+        .map(|mut d| d.next().is_some())
+        .unwrap_or(false);
+    if !non_empty {
+        return Ok(false);
+    }
+    let config_json = run_dir.join(CONFIG_FILE);
+    let recorded: Option<serde_json::Value> = std::fs::read_to_string(&config_json)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok());
+    if recorded.as_ref() != Some(resolved) {
+        return Err(Error::invalid(
+            run_dir,
+            format!("holds a run of another config (see its {CONFIG_FILE}); remove it or rerun with scripts/pipeline.sh --force"),
+        ));
+    }
+    if !run_dir.join(output).is_file() {
+        return Err(Error::invalid(
+            run_dir,
+            format!("holds an unfinished run of this config (no {output}); continue it with --resume or remove it"),
+        ));
+    }
+    Ok(true)
+}
+
 /// A prepared run folder.
 pub struct RunDir {
     pub path: PathBuf,

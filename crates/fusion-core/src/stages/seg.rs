@@ -114,6 +114,15 @@ impl Task for SegTask<'_> {
     }
 }
 
+/// Whether the run folder of the config at `config_path` already holds this
+/// stage's output trained from the same config (see [`super::run_dir::is_current`]).
+pub fn up_to_date(config_path: &Path) -> Result<bool> {
+    let cfg = SegTrainConfig::load(config_path)?;
+    let resolved =
+        serde_json::to_value(&cfg).map_err(|e| Error::Compute(format!("config to JSON: {e}")))?;
+    super::run_dir::is_current(&cfg.run_dir, OUTPUT_FILE, &resolved)
+}
+
 /// Runs `seg-train` with the config at `config_path`.
 pub fn run(config_path: &Path, opts: &RunOptions) -> Result<SegOutcome> {
     let cfg = SegTrainConfig::load(config_path)?;
