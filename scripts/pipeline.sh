@@ -45,5 +45,11 @@ for cfg in "$configs"/fusion-*.toml; do
   "$bin/fusion-train" --config "$cfg" --reuse
 done
 
+# Stage 4: the report. It is cheap next to training and never stale: rerun it.
+stage evaluate
+eval_dir=$(sed -n 's/^run_dir = "\(.*\)"/\1/p' "$configs/eval.toml")
+rm -rf -- "$eval_dir"
+"$bin/evaluate" --config "$configs/eval.toml"
+
 echo
-echo "pipeline ($profile) finished in $(( $(date +%s) - started )) s"
+echo "pipeline ($profile) finished in $(( $(date +%s) - started )) s: report in $eval_dir/report.md"

@@ -14,11 +14,12 @@ use fusion_core::train::{
 };
 use fusion_sim::Rng;
 
-const ALL_MODES: [FusionMode; 4] = [
+const ALL_MODES: [FusionMode; 5] = [
     FusionMode::Conditional,
     FusionMode::Multiplier,
     FusionMode::Naive,
     FusionMode::WeightedSum,
+    FusionMode::RgbOnly,
 ];
 
 /// Builds a model in a fresh `VarMap` and initialises it from `seed`.
@@ -204,7 +205,7 @@ fn every_fusion_mode_gives_one_steering_value_and_bounded_multipliers() {
                 }
                 assert!(out.multipliers.is_none());
             }
-            FusionMode::Naive => {
+            FusionMode::Naive | FusionMode::RgbOnly => {
                 assert!(out.multipliers.is_none() && out.conditional.is_none())
             }
         }
@@ -306,6 +307,15 @@ fn fusion_head_tensor_names() {
             ),
         ),
         (FusionMode::Naive, literal(&control69)),
+        (
+            FusionMode::RgbOnly,
+            literal(&[
+                ("control.fc1.bias", &[10]),
+                ("control.fc1.weight", &[10, 64]),
+                ("control.fc2.bias", &[1]),
+                ("control.fc2.weight", &[1, 10]),
+            ]),
+        ),
         (
             FusionMode::WeightedSum,
             literal(&[

@@ -7,6 +7,7 @@
 
 pub mod datagen;
 pub mod depth;
+pub mod eval;
 pub mod fusion;
 pub mod seg;
 

@@ -3,3 +3,4 @@
 pub mod closed_loop;
 pub mod metrics;
 pub mod plots;
+pub mod report;

@@ -43,6 +43,9 @@ pub enum FusionMode {
     Multiplier,
     Naive,
     WeightedSum,
+    /// Single-sensor baseline: control on the seg embedding alone (the
+    /// depth input is ignored), for the ablation table.
+    RgbOnly,
 }
 
 /// Activation of the conditional vector C.
@@ -133,6 +136,7 @@ enum Head {
         embedding: Linear,
     },
     Naive,
+    RgbOnly,
     WeightedSum {
         depth: Linear,
         embedding: Linear,
@@ -185,6 +189,7 @@ impl FusionHead {
                 (head, f)
             }
             FusionMode::Naive => (Head::Naive, f),
+            FusionMode::RgbOnly => (Head::RgbOnly, cfg.embedding_dim),
             FusionMode::WeightedSum => {
                 let p = vb.pp("project");
                 let head = Head::WeightedSum {
@@ -255,6 +260,11 @@ impl FusionHead {
                     conditional: None,
                 })
             }
+            Head::RgbOnly => Ok(FusionOutput {
+                steer: self.control.forward(embedding)?, // [B, 64] -> [B, 1]
+                multipliers: None,
+                conditional: None,
+            }),
             Head::Naive => {
                 let f = Tensor::cat(&[depth, embedding], 1)?; // -> [B, 69]
                 Ok(FusionOutput {

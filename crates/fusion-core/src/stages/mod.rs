@@ -8,6 +8,7 @@
 
 pub mod datagen;
 pub mod depth;
+pub mod evaluate;
 pub mod fusion;
 pub mod run_dir;
 pub mod seg;

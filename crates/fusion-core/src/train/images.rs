@@ -63,6 +63,24 @@ pub fn check_image_size(ds: &Dataset, side: usize) -> Result<()> {
     Ok(())
 }
 
+/// Interleaved RGB (`HWC`) to planar (`CHW`), the layout the nets read.
+pub fn hwc_to_chw(hwc: &[u8]) -> Vec<u8> {
+    let px = hwc.len() / 3;
+    let mut chw = vec![0u8; hwc.len()];
+    for (p, rgb) in hwc.chunks_exact(3).enumerate() {
+        chw[p] = rgb[0];
+        chw[px + p] = rgb[1];
+        chw[2 * px + p] = rgb[2];
+    }
+    chw
+}
+
+/// Depth in metres clipped to `[0, max_m]` and scaled to `[0, 1]`: the
+/// depth net's input (a blank sensor is all zeros).
+pub fn scale_depth(metres: &[f32], max_m: f32) -> Vec<f32> {
+    metres.iter().map(|m| m.clamp(0.0, max_m) / max_m).collect()
+}
+
 impl Images {
     /// Decodes every sample of `ds` (in `Dataset::samples` order).
     pub fn load(ds: &Dataset, wanted: Wanted<'_>) -> Result<Images> {
@@ -90,14 +108,7 @@ impl Images {
             .par_iter()
             .map(|s| {
                 let rgb = if wanted.rgb {
-                    let hwc = ds.load_rgb(s.episode, s.index)?;
-                    let mut chw = vec![0u8; 3 * px];
-                    for (p, rgb) in hwc.chunks_exact(3).enumerate() {
-                        chw[p] = rgb[0];
-                        chw[px + p] = rgb[1];
-                        chw[2 * px + p] = rgb[2];
-                    }
-                    chw
+                    hwc_to_chw(&ds.load_rgb(s.episode, s.index)?)
                 } else {
                     Vec::new()
                 };
@@ -106,11 +117,7 @@ impl Images {
                     None => Vec::new(),
                 };
                 let depth = match wanted.depth_max_m {
-                    Some(max) => ds
-                        .load_depth(s.episode, s.index)?
-                        .into_iter()
-                        .map(|m| m.clamp(0.0, max) / max)
-                        .collect(),
+                    Some(max) => scale_depth(&ds.load_depth(s.episode, s.index)?, max),
                     None => Vec::new(),
                 };
                 Ok(One { rgb, labels, depth })
@@ -142,6 +149,20 @@ impl Images {
             out.episode.push(s.episode);
         }
         Ok(out)
+    }
+
+    /// One simulator frame, preprocessed exactly as a decoded dataset sample
+    /// (closed-loop driving feeds the nets through this).
+    pub fn from_frame(frame: &fusion_sim::Frame, max_depth_m: f32) -> Images {
+        Images {
+            side: frame.width as usize,
+            n: 1,
+            rgb: hwc_to_chw(&frame.rgb),
+            labels: Vec::new(),
+            depth: scale_depth(&frame.depth_m, max_depth_m),
+            steer: vec![0.0],
+            episode: vec![0],
+        }
     }
 
     fn px(&self) -> usize {

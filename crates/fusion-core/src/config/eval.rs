@@ -1,0 +1,207 @@
+//! Configuration of `evaluate`: which test sets, which trained heads, and
+//! which experiments of the paper to run on them.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::eval::closed_loop::DriveConfig;
+use crate::models::FusionMode;
+
+/// Which sensors feed the model; a failed sensor's input is zeroed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Sensors {
+    Both,
+    /// RGB input zeroed.
+    DepthOnly,
+    /// Depth input zeroed.
+    RgbOnly,
+}
+
+impl Sensors {
+    pub const ALL: [Sensors; 3] = [Sensors::Both, Sensors::DepthOnly, Sensors::RgbOnly];
+
+    /// The name used in configs, CSV and JSON.
+    pub fn name(self) -> &'static str {
+        match self {
+            Sensors::Both => "both",
+            Sensors::DepthOnly => "depth-only",
+            Sensors::RgbOnly => "rgb-only",
+        }
+    }
+
+    /// The paper's wording.
+    pub fn label(self) -> &'static str {
+        match self {
+            Sensors::Both => "Both sensors",
+            Sensors::DepthOnly => "Depth only",
+            Sensors::RgbOnly => "RGB only",
+        }
+    }
+
+    pub fn depth_works(self) -> bool {
+        self != Sensors::RgbOnly
+    }
+
+    pub fn rgb_works(self) -> bool {
+        self != Sensors::DepthOnly
+    }
+}
+
+/// One trained head (one weights file per seed).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelEntry {
+    /// Name in the report, e.g. "conditional S=1".
+    pub name: String,
+    /// The mode the file must hold (checked against its metadata).
+    pub mode: FusionMode,
+    /// `fusion.safetensors` files, one per training seed.
+    pub weights: Vec<PathBuf>,
+}
+
+/// Closed-loop driving (the paper's videos).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClosedLoopConfig {
+    /// Run it at all (needs test sets recorded by the built-in simulator).
+    #[serde(default = "yes")]
+    pub enabled: bool,
+    /// Test episodes driven per weather (all when absent).
+    #[serde(default)]
+    pub episodes: Option<usize>,
+    #[serde(default)]
+    pub drive: DriveConfig,
+}
+
+fn yes() -> bool {
+    true
+}
+
+impl Default for ClosedLoopConfig {
+    fn default() -> Self {
+        ClosedLoopConfig {
+            enabled: true,
+            episodes: None,
+            drive: DriveConfig::default(),
+        }
+    }
+}
+
+/// The whole `evaluate` TOML.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalConfig {
+    /// Output folder: report.md, report.json, predictions.csv, figures. Must not exist.
+    pub run_dir: PathBuf,
+    /// The training set: test sets must share its camera.
+    pub train_data: PathBuf,
+    /// Test sets, one per weather (ClearNoon and MidRainSunset in the paper).
+    pub test_data: Vec<PathBuf>,
+    /// Label remap table the segmentation net was trained with.
+    pub labels: PathBuf,
+    /// Sensor configurations to test.
+    #[serde(default = "all_sensors")]
+    pub sensors: Vec<Sensors>,
+    /// The model of the paper's Huber table and of closed-loop cases 1-6.
+    pub main_model: String,
+    /// A `multiplier` model: multiplier traces and closed-loop cases 7-9.
+    #[serde(default)]
+    pub traces_model: Option<String>,
+    /// Every head to evaluate (the ablation table lists them all).
+    pub models: Vec<ModelEntry>,
+    /// RGB / ground truth / reconstruction samples per weather in the figure.
+    #[serde(default = "three")]
+    pub reconstruction_samples: usize,
+    /// Batch size of feature extraction and segmentation.
+    #[serde(default = "default_batch")]
+    pub batch: usize,
+    #[serde(default)]
+    pub closed_loop: ClosedLoopConfig,
+}
+
+fn all_sensors() -> Vec<Sensors> {
+    Sensors::ALL.to_vec()
+}
+
+fn three() -> usize {
+    3
+}
+
+fn default_batch() -> usize {
+    64
+}
+
+impl EvalConfig {
+    pub fn load(path: &Path) -> Result<EvalConfig> {
+        let cfg: EvalConfig = super::load_toml(path)?;
+        cfg.validate(path)?;
+        Ok(cfg)
+    }
+
+    fn validate(&self, path: &Path) -> Result<()> {
+        let field = |name: &str, msg: String| Error::field(path, None, name, msg);
+        if self.test_data.is_empty() {
+            return Err(field("test_data", "needs at least one test set".into()));
+        }
+        if self.sensors.is_empty() {
+            return Err(field(
+                "sensors",
+                "needs at least one sensor configuration".into(),
+            ));
+        }
+        if self.models.is_empty() {
+            return Err(field(
+                "models",
+                "needs at least one [[models]] entry".into(),
+            ));
+        }
+        if self.batch == 0 {
+            return Err(field("batch", "must be at least 1".into()));
+        }
+        for (i, m) in self.models.iter().enumerate() {
+            if m.weights.is_empty() {
+                return Err(field(
+                    &format!("models[{i}].weights"),
+                    "lists no file".into(),
+                ));
+            }
+            if self.models[..i].iter().any(|o| o.name == m.name) {
+                return Err(field(
+                    &format!("models[{i}].name"),
+                    format!("{:?} is used twice", m.name),
+                ));
+            }
+        }
+        let find = |name: &str| self.models.iter().find(|m| m.name == name);
+        if find(&self.main_model).is_none() {
+            return Err(field(
+                "main_model",
+                format!(
+                    "{:?} is not the name of any [[models]] entry",
+                    self.main_model
+                ),
+            ));
+        }
+        if let Some(t) = &self.traces_model {
+            match find(t) {
+                None => {
+                    return Err(field(
+                        "traces_model",
+                        format!("{t:?} is not the name of any [[models]] entry"),
+                    ))
+                }
+                Some(m) if m.mode != FusionMode::Multiplier => {
+                    return Err(field(
+                        "traces_model",
+                        format!("{t:?} is not a multiplier model"),
+                    ))
+                }
+                _ => {}
+            }
+        }
+        Ok(())
+    }
+}

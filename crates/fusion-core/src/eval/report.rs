@@ -1,0 +1,343 @@
+//! The evaluation report: one serialisable structure, written as
+//! `report.json` and rendered as `report.md`, so both show the same numbers.
+
+use std::fmt::Write as _;
+
+use serde::{Deserialize, Serialize};
+
+use super::closed_loop::DriveSummary;
+
+/// The paper's Table I (Huber loss x 1e-3), by sensor configuration then weather.
+pub const PAPER_HUBER_E3: [(&str, &str, f64); 6] = [
+    ("both", "ClearNoon", 7.8),
+    ("both", "MidRainSunset", 19.1),
+    ("depth-only", "ClearNoon", 13.4),
+    ("depth-only", "MidRainSunset", 13.8),
+    ("rgb-only", "ClearNoon", 15.7),
+    ("rgb-only", "MidRainSunset", 32.7),
+];
+
+pub fn paper_huber_e3(sensors: &str, weather: &str) -> Option<f64> {
+    PAPER_HUBER_E3
+        .iter()
+        .find(|(s, w, _)| *s == sensors && *w == weather)
+        .map(|p| p.2)
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FileRef {
+    pub path: String,
+    pub sha256: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TestSetRef {
+    pub path: String,
+    pub weather: String,
+    pub episodes: usize,
+    pub samples: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelRef {
+    pub name: String,
+    pub mode: String,
+    pub seed: u64,
+    pub file: FileRef,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Inputs {
+    pub seg: FileRef,
+    pub depth: FileRef,
+    pub test_sets: Vec<TestSetRef>,
+    pub models: Vec<ModelRef>,
+}
+
+/// One cell of the paper's table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HuberCell {
+    pub sensors: String,
+    pub weather: String,
+    pub samples: usize,
+    pub huber_e3: f64,
+    pub paper_e3: Option<f64>,
+    /// Lowest loss of its weather's column.
+    pub best: bool,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HuberTable {
+    pub model: String,
+    pub cells: Vec<HuberCell>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClassIou {
+    pub class: String,
+    pub iou: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SegQuality {
+    pub weather: String,
+    pub samples: usize,
+    pub classes: Vec<ClassIou>,
+    pub miou: f64,
+    pub pixel_accuracy: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TracePanel {
+    pub weather: String,
+    pub sensors: String,
+    /// Standard deviation of M_D and M_E over the turn's frames.
+    pub std_md: f64,
+    pub std_me: f64,
+    pub mean_md: f64,
+    pub mean_me: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Traces {
+    pub model: String,
+    pub episode: String,
+    /// First and last frame of the turn.
+    pub turn_frames: (u32, u32),
+    pub panels: Vec<TracePanel>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClosedLoopCase {
+    /// The paper's video number (Table II).
+    pub video: u32,
+    pub model: String,
+    pub weather: String,
+    pub sensors: String,
+    pub summary: DriveSummary,
+    /// What the paper's video shows for this case.
+    pub paper: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AblationCell {
+    pub weather: String,
+    pub sensors: String,
+    pub mean_e3: f64,
+    /// Standard deviation over seeds (0 with one seed).
+    pub std_e3: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AblationRow {
+    pub model: String,
+    pub mode: String,
+    pub seeds: usize,
+    pub cells: Vec<AblationCell>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    pub generator: String,
+    pub config_file: String,
+    pub inputs: Inputs,
+    pub huber: HuberTable,
+    pub segmentation: Vec<SegQuality>,
+    pub traces: Option<Traces>,
+    pub closed_loop: Vec<ClosedLoopCase>,
+    pub ablation: Vec<AblationRow>,
+    /// Why a section is missing, if one is.
+    pub notes: Vec<String>,
+}
+
+fn opt(v: Option<f64>, digits: usize) -> String {
+    v.map_or("-".into(), |v| format!("{v:.digits$}"))
+}
+
+impl Report {
+    /// The Markdown rendering of exactly these numbers.
+    pub fn to_markdown(&self) -> String {
+        let mut md = String::new();
+        let w = &mut md;
+        let _ = writeln!(w, "# Evaluation report\n");
+        let _ = writeln!(
+            w,
+            "Made by `{}` from `{}`.\n",
+            self.generator, self.config_file
+        );
+
+        let _ = writeln!(w, "## Huber loss (x 1e-3), model `{}`\n", self.huber.model);
+        let _ = writeln!(w, "The failed sensor's input is zeroed. Ours beside the paper's Table I; **bold** is the best of its weather.\n");
+        let weathers = unique(self.huber.cells.iter().map(|c| c.weather.clone()));
+        let sensors = unique(self.huber.cells.iter().map(|c| c.sensors.clone()));
+        let _ = write!(w, "| functioning sensors |");
+        for wt in &weathers {
+            let _ = write!(w, " {wt} (ours) | {wt} (paper) |");
+        }
+        let _ = writeln!(w);
+        let _ = writeln!(w, "|---|{}", "---:|".repeat(2 * weathers.len()));
+        for s in &sensors {
+            let _ = write!(w, "| {s} |");
+            for wt in &weathers {
+                match self
+                    .huber
+                    .cells
+                    .iter()
+                    .find(|c| &c.sensors == s && &c.weather == wt)
+                {
+                    Some(c) => {
+                        let ours = format!("{:.2}", c.huber_e3);
+                        let ours = if c.best { format!("**{ours}**") } else { ours };
+                        let _ = write!(w, " {ours} | {} |", opt(c.paper_e3, 1));
+                    }
+                    None => {
+                        let _ = write!(w, " - | - |");
+                    }
+                }
+            }
+            let _ = writeln!(w);
+        }
+
+        let _ = writeln!(
+            w,
+            "\n## Segmentation quality (stage 1, trained on ClearNoon)\n"
+        );
+        if let Some(first) = self.segmentation.first() {
+            let _ = write!(w, "| weather | samples | mIoU | pixel acc. |");
+            for c in &first.classes {
+                let _ = write!(w, " {} |", c.class);
+            }
+            let _ = writeln!(w);
+            let _ = writeln!(
+                w,
+                "|---|---:|---:|---:|{}",
+                "---:|".repeat(first.classes.len())
+            );
+            for q in &self.segmentation {
+                let _ = write!(
+                    w,
+                    "| {} | {} | {:.3} | {:.3} |",
+                    q.weather, q.samples, q.miou, q.pixel_accuracy
+                );
+                for c in &q.classes {
+                    let _ = write!(w, " {} |", opt(c.iou, 3));
+                }
+                let _ = writeln!(w);
+            }
+            let _ = writeln!(
+                w,
+                "\n![RGB, ground truth and reconstruction per weather](reconstruction.png)\n"
+            );
+        }
+
+        let _ = writeln!(w, "## Multiplier traces\n");
+        match &self.traces {
+            Some(t) => {
+                let _ = writeln!(
+                    w,
+                    "Model `{}`, test episode {} (a left turn, frames {}-{}). Standard deviation of each multiplier over the turn: a failed sensor's multiplier should stay flat, a working one move.\n",
+                    t.model, t.episode, t.turn_frames.0, t.turn_frames.1
+                );
+                let _ = writeln!(w, "| panel | std M_D | std M_E | mean M_D | mean M_E |");
+                let _ = writeln!(w, "|---|---:|---:|---:|---:|");
+                for p in &t.panels {
+                    let _ = writeln!(
+                        w,
+                        "| {} / {} | {:.4} | {:.4} | {:.3} | {:.3} |",
+                        p.weather, p.sensors, p.std_md, p.std_me, p.mean_md, p.mean_me
+                    );
+                }
+                let _ = writeln!(w, "\n![Multiplier traces](multipliers.png)\n");
+            }
+            None => {
+                let _ = writeln!(w, "Not run (see notes).\n");
+            }
+        }
+
+        let _ = writeln!(w, "## Closed loop (the paper's videos, measured)\n");
+        if self.closed_loop.is_empty() {
+            let _ = writeln!(w, "Not run (see notes).\n");
+        } else {
+            let _ = writeln!(w, "| video | model | weather | sensors | success | lane departures | curb contacts | mean abs lateral error (m) | paper |");
+            let _ = writeln!(w, "|---:|---|---|---|---:|---:|---:|---:|---|");
+            for c in &self.closed_loop {
+                let s = &c.summary;
+                let _ = writeln!(
+                    w,
+                    "| {} | {} | {} | {} | {}/{} | {} | {} | {:.2} | {} |",
+                    c.video,
+                    c.model,
+                    c.weather,
+                    c.sensors,
+                    s.successes,
+                    s.drives,
+                    s.lane_departures,
+                    s.curb_contacts,
+                    s.mean_abs_lateral_m,
+                    c.paper
+                );
+            }
+            let _ = writeln!(w, "\nTop-down trajectories: `trajectories-<video>.png`.\n");
+        }
+
+        let _ = writeln!(w, "## Ablation (Huber x 1e-3, mean +- std over seeds)\n");
+        if let Some(first) = self.ablation.first() {
+            let _ = write!(w, "| model | mode | seeds |");
+            for c in &first.cells {
+                let _ = write!(w, " {} {} |", c.weather, c.sensors);
+            }
+            let _ = writeln!(w);
+            let _ = writeln!(w, "|---|---|---:|{}", "---:|".repeat(first.cells.len()));
+            for r in &self.ablation {
+                let _ = write!(w, "| {} | {} | {} |", r.model, r.mode, r.seeds);
+                for c in &r.cells {
+                    let _ = write!(w, " {:.2} +- {:.2} |", c.mean_e3, c.std_e3);
+                }
+                let _ = writeln!(w);
+            }
+        }
+
+        let _ = writeln!(w, "\n## Inputs\n");
+        let _ = writeln!(
+            w,
+            "- seg: `{}` (sha256 {})",
+            self.inputs.seg.path, self.inputs.seg.sha256
+        );
+        let _ = writeln!(
+            w,
+            "- depth: `{}` (sha256 {})",
+            self.inputs.depth.path, self.inputs.depth.sha256
+        );
+        for t in &self.inputs.test_sets {
+            let _ = writeln!(
+                w,
+                "- test set `{}`: {}, {} episodes, {} samples",
+                t.path, t.weather, t.episodes, t.samples
+            );
+        }
+        for m in &self.inputs.models {
+            let _ = writeln!(
+                w,
+                "- model {} ({}, seed {}): `{}` (sha256 {})",
+                m.name, m.mode, m.seed, m.file.path, m.file.sha256
+            );
+        }
+        if !self.notes.is_empty() {
+            let _ = writeln!(w, "\n## Notes\n");
+            for n in &self.notes {
+                let _ = writeln!(w, "- {n}");
+            }
+        }
+        md
+    }
+}
+
+fn unique(items: impl Iterator<Item = String>) -> Vec<String> {
+    let mut out: Vec<String> = Vec::new();
+    for i in items {
+        if !out.contains(&i) {
+            out.push(i);
+        }
+    }
+    out
+}
