@@ -1,0 +1,270 @@
+//! `evaluate` through its binary, on heads trained from the committed
+//! fixtures: the report recomputes from predictions.csv, is deterministic,
+//! and bad inputs are refused with one line and no report left behind.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::OnceLock;
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../..")
+        .canonicalize()
+        .unwrap()
+}
+
+fn run(bin: &str, config: &Path) -> Output {
+    Command::new(bin)
+        .arg("--config")
+        .arg(config)
+        .current_dir(root())
+        .output()
+        .unwrap()
+}
+
+fn ok(out: Output) -> Output {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+fn one_line_error(out: &Output) -> String {
+    assert!(!out.status.success(), "expected failure");
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    err
+}
+
+/// A temp folder with the ci profile's configs pointed into it, and the
+/// producers and two heads trained there once for all tests.
+struct Trained {
+    dir: tempfile::TempDir,
+}
+
+impl Trained {
+    fn runs(&self) -> PathBuf {
+        self.dir.path().join("runs")
+    }
+
+    /// configs/ci/<name> with `runs/ci` redirected into the temp folder.
+    fn config(&self, name: &str, edit: impl Fn(String) -> String) -> PathBuf {
+        let text = std::fs::read_to_string(root().join("configs/ci").join(name)).unwrap();
+        let text = edit(text.replace("runs/ci", self.runs().to_str().unwrap()));
+        // Named by content, so that differently edited copies never collide.
+        let path = self.dir.path().join(format!("{:x}-{name}", fxhash(&text)));
+        std::fs::write(&path, text).unwrap();
+        path
+    }
+}
+
+fn fxhash(s: &str) -> u64 {
+    s.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+    })
+}
+
+/// Only two heads and a short closed loop keep the test fast.
+fn eval_edit(text: String) -> String {
+    let mut blocks = text.split("[[models]]");
+    let mut out = blocks.next().unwrap_or_default().to_string();
+    for block in blocks {
+        if block.contains("name = \"conditional\"") || block.contains("name = \"multiplier\"") {
+            out.push_str("[[models]]");
+            out.push_str(block);
+        } else if let Some(i) = block.find("[closed_loop]") {
+            // A dropped model block may carry the [closed_loop] tables after it.
+            out.push_str(&block[i..]);
+        }
+    }
+    out.replace("episodes = 2", "episodes = 1")
+        .replace("max_steps = 120", "max_steps = 30")
+}
+
+fn trained() -> &'static Trained {
+    static TRAINED: OnceLock<Trained> = OnceLock::new();
+    TRAINED.get_or_init(|| {
+        let t = Trained {
+            dir: tempfile::tempdir().unwrap(),
+        };
+        ok(run(
+            env!("CARGO_BIN_EXE_seg-train"),
+            &t.config("seg.toml", |s| s),
+        ));
+        ok(run(
+            env!("CARGO_BIN_EXE_depth-train"),
+            &t.config("depth.toml", |s| s),
+        ));
+        for mode in ["conditional", "multiplier"] {
+            ok(run(
+                env!("CARGO_BIN_EXE_fusion-train"),
+                &t.config(&format!("fusion-{mode}.toml"), |s| s),
+            ));
+        }
+        t
+    })
+}
+
+fn evaluate(config: &Path) -> Output {
+    run(env!("CARGO_BIN_EXE_evaluate"), config)
+}
+
+fn eval_config(t: &Trained, out: &str, extra: impl Fn(String) -> String) -> PathBuf {
+    t.config("eval.toml", |s| {
+        extra(eval_edit(s).replace("/eval\"", &format!("/{out}\"")))
+    })
+}
+
+#[test]
+fn report_recomputes_from_predictions_and_is_deterministic() {
+    let t = trained();
+    let (a, b) = (
+        eval_config(t, "eval-a", |s| s),
+        eval_config(t, "eval-b", |s| s),
+    );
+    ok(evaluate(&a));
+    ok(evaluate(&b));
+    let (ra, rb) = (t.runs().join("eval-a"), t.runs().join("eval-b"));
+    let json_a = std::fs::read_to_string(ra.join("report.json")).unwrap();
+    let json_b = std::fs::read_to_string(rb.join("report.json")).unwrap();
+    // The config file name differs between the two runs; nothing else may.
+    let strip = |s: &str| {
+        s.lines()
+            .filter(|l| !l.contains("\"config_file\""))
+            .collect::<Vec<_>>()
+            .join("\n")
+    };
+    assert_eq!(
+        strip(&json_a),
+        strip(&json_b),
+        "two runs of one evaluation differ"
+    );
+    for f in [
+        "report.md",
+        "predictions.csv",
+        "reconstruction.png",
+        "multipliers.png",
+        "multipliers.csv",
+        "trajectories-1.png",
+    ] {
+        assert!(ra.join(f).is_file(), "missing {f}");
+    }
+
+    // The Huber table, recomputed independently from predictions.csv.
+    let report: serde_json::Value = serde_json::from_str(&json_a).unwrap();
+    let csv = std::fs::read_to_string(ra.join("predictions.csv")).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let main = report["huber"]["model"].as_str().unwrap();
+    let cells = report["huber"]["cells"].as_array().unwrap();
+    assert_eq!(cells.len(), 6);
+    for cell in cells {
+        let (weather, sensors) = (
+            cell["weather"].as_str().unwrap(),
+            cell["sensors"].as_str().unwrap(),
+        );
+        let (mut sum, mut n) = (0.0f64, 0usize);
+        for line in csv.lines().skip(1) {
+            let f: Vec<&str> = line.split(',').collect();
+            if f[col("model")] == main
+                && f[col("weather")] == weather
+                && f[col("sensors")] == sensors
+            {
+                let e = (f[col("prediction")].parse::<f64>().unwrap()
+                    - f[col("target")].parse::<f64>().unwrap())
+                .abs();
+                sum += if e <= 1.0 { 0.5 * e * e } else { e - 0.5 };
+                n += 1;
+            }
+        }
+        assert_eq!(n as u64, cell["samples"].as_u64().unwrap());
+        let recomputed = sum / n as f64 * 1e3;
+        let reported = cell["huber_e3"].as_f64().unwrap();
+        assert!(
+            (recomputed - reported).abs() <= 1e-6 * reported.abs().max(1.0),
+            "{weather} {sensors}: {recomputed} vs {reported}"
+        );
+        assert!(cell["paper_e3"].as_f64().is_some());
+    }
+    // Multiplier heads carry their multipliers into the CSV.
+    assert!(csv
+        .lines()
+        .any(|l| l.starts_with("multiplier,") && !l.ends_with(",,")));
+    // Nine closed-loop cases, as the paper's nine videos.
+    assert_eq!(report["closed_loop"].as_array().unwrap().len(), 9);
+}
+
+#[test]
+fn a_head_of_the_wrong_mode_is_refused() {
+    let t = trained();
+    let cfg = eval_config(t, "eval-wrong-mode", |s| {
+        s.replacen("mode = \"conditional\"", "mode = \"naive\"", 1)
+    });
+    let err = one_line_error(&evaluate(&cfg));
+    assert!(
+        err.contains("models[0].mode") && err.contains("Conditional"),
+        "{err}"
+    );
+    assert!(!t.runs().join("eval-wrong-mode").exists());
+}
+
+#[test]
+fn a_missing_test_set_is_refused() {
+    let t = trained();
+    let cfg = eval_config(t, "eval-missing", |s| {
+        s.replace("fixtures/ci/test-MidRainSunset", "fixtures/ci/test-Nowhere")
+    });
+    let err = one_line_error(&evaluate(&cfg));
+    assert!(err.contains("test-Nowhere"), "{err}");
+    assert!(!t.runs().join("eval-missing").exists());
+}
+
+#[test]
+fn a_test_set_with_another_camera_is_refused() {
+    let t = trained();
+    let copy = t.dir.path().join("test-other-camera");
+    copy_dir(&root().join("fixtures/ci/test-MidRainSunset"), &copy);
+    let info = copy.join("dataset.json");
+    let text = std::fs::read_to_string(&info)
+        .unwrap()
+        .replace("\"fov_deg\": 90.0", "\"fov_deg\": 100.0");
+    std::fs::write(&info, text).unwrap();
+    let cfg = eval_config(t, "eval-camera", |s| {
+        s.replace("fixtures/ci/test-MidRainSunset", copy.to_str().unwrap())
+    });
+    let err = one_line_error(&evaluate(&cfg));
+    assert!(
+        err.contains("test-other-camera/dataset.json") && err.contains("camera"),
+        "{err}"
+    );
+    assert!(!t.runs().join("eval-camera").exists());
+}
+
+#[test]
+fn an_unknown_sensor_configuration_is_refused() {
+    let t = trained();
+    let cfg = eval_config(t, "eval-sensors", |s| {
+        s.replace("\"rgb-only\"]", "\"lidar-only\"]")
+    });
+    let err = one_line_error(&evaluate(&cfg));
+    assert!(
+        err.contains("field \"sensors\"") && err.contains("lidar-only"),
+        "{err}"
+    );
+    assert!(!t.runs().join("eval-sensors").exists());
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let p = entry.unwrap().path();
+        let dest = to.join(p.file_name().unwrap());
+        if p.is_dir() {
+            copy_dir(&p, &dest);
+        } else {
+            std::fs::copy(&p, &dest).unwrap();
+        }
+    }
+}
