@@ -3,4 +3,5 @@
 pub mod closed_loop;
 pub mod metrics;
 pub mod plots;
+pub mod regression;
 pub mod report;
