@@ -39,10 +39,14 @@ stage seg-train
 stage depth-train
 "$bin/depth-train" --config "$configs/depth.toml" --reuse
 
-# Stage 3: every fusion head of the profile, on the frozen producers.
+# Stage 3: every fusion head of the profile, on the frozen producers, with
+# each seed of the ablation (into <run_dir>/seed-N).
+case "$profile" in ci) seeds="1";; *) seeds="1 2 3";; esac
 for cfg in "$configs"/fusion-*.toml; do
-  stage "fusion-train $(basename "$cfg" .toml)"
-  "$bin/fusion-train" --config "$cfg" --reuse
+  for seed in $seeds; do
+    stage "fusion-train $(basename "$cfg" .toml) seed $seed"
+    "$bin/fusion-train" --config "$cfg" --seed "$seed" --reuse
+  done
 done
 
 # Stage 4: the report. It is cheap next to training and never stale: rerun it.

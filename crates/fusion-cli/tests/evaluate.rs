@@ -71,7 +71,7 @@ fn eval_edit(text: String) -> String {
     let mut blocks = text.split("[[models]]");
     let mut out = blocks.next().unwrap_or_default().to_string();
     for block in blocks {
-        if block.contains("name = \"conditional\"") || block.contains("name = \"multiplier\"") {
+        if block.contains("name = \"conditional\"\n") || block.contains("name = \"multiplier\"\n") {
             out.push_str("[[models]]");
             out.push_str(block);
         } else if let Some(i) = block.find("[closed_loop]") {

@@ -26,6 +26,10 @@ struct Args {
     /// Exit after this many completed epochs, as if killed (for testing --resume).
     #[arg(long, value_name = "EPOCHS")]
     stop_after: Option<u64>,
+    /// Train with seed N instead of the config's [training] seed, into
+    /// <run_dir>/seed-N (the ablation trains each head with several seeds).
+    #[arg(long, value_name = "N")]
+    seed: Option<u64>,
 }
 
 fn main() -> ExitCode {
@@ -33,9 +37,10 @@ fn main() -> ExitCode {
     let opts = RunOptions {
         resume: args.resume,
         stop_after: args.stop_after,
+        seed: args.seed,
     };
     fusion_cli::finish((|| {
-        if args.reuse && fusion::up_to_date(&args.config)? {
+        if args.reuse && fusion::up_to_date(&args.config, &opts)? {
             println!("{}: up to date", args.config.display());
             return Ok(());
         }

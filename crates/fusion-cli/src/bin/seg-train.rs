@@ -33,6 +33,7 @@ fn main() -> ExitCode {
     let opts = RunOptions {
         resume: args.resume,
         stop_after: args.stop_after,
+        ..RunOptions::default()
     };
     fusion_cli::finish((|| {
         if args.reuse && seg::up_to_date(&args.config)? {

@@ -249,8 +249,8 @@ fn mixture(injector: &FailureInjector) -> [f64; 4] {
 /// Whether the run folder already holds a head trained from the same config
 /// *and* from the same frozen producer files (their sha256 is compared with
 /// the one recorded in the output).
-pub fn up_to_date(config_path: &Path) -> Result<bool> {
-    let cfg = FusionTrainConfig::load(config_path)?;
+pub fn up_to_date(config_path: &Path, opts: &RunOptions) -> Result<bool> {
+    let cfg = load_config(config_path, opts)?;
     let resolved =
         serde_json::to_value(&cfg).map_err(|e| Error::Compute(format!("config to JSON: {e}")))?;
     if !super::run_dir::is_current(&cfg.run_dir, OUTPUT_FILE, &resolved)? {
@@ -284,8 +284,18 @@ pub fn up_to_date(config_path: &Path) -> Result<bool> {
 }
 
 /// Runs `fusion-train` with the config at `config_path`.
+/// The config at `config_path` with the `--seed` override applied.
+pub fn load_config(config_path: &Path, opts: &RunOptions) -> Result<FusionTrainConfig> {
+    let mut cfg = FusionTrainConfig::load(config_path)?;
+    if let Some(seed) = opts.seed {
+        cfg.training.seed = seed;
+        cfg.run_dir = cfg.run_dir.join(format!("seed-{seed}"));
+    }
+    Ok(cfg)
+}
+
 pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
-    let cfg = FusionTrainConfig::load(config_path)?;
+    let cfg = load_config(config_path, opts)?;
     precheck(&cfg.run_dir, opts)?;
     let injector = FailureInjector::new(cfg.failure.clone())
         .map_err(|e| Error::field(config_path, None, "failure", e.to_string()))?;

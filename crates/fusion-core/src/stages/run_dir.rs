@@ -29,6 +29,9 @@ pub struct RunOptions {
     pub resume: bool,
     /// Exit after this many completed epochs, as if killed (for testing resume).
     pub stop_after: Option<u64>,
+    /// fusion-train: train with this seed instead of the config's, into
+    /// `<run_dir>/seed-<N>` (the ablation trains every head with several seeds).
+    pub seed: Option<u64>,
 }
 
 /// For pipelines (`--reuse`): whether `run_dir` already holds a finished
