@@ -14,9 +14,14 @@ fn root() -> PathBuf {
 }
 
 fn run(bin: &str, config: &Path) -> Output {
+    run_with(bin, config, &[])
+}
+
+fn run_with(bin: &str, config: &Path, args: &[&str]) -> Output {
     Command::new(bin)
         .arg("--config")
         .arg(config)
+        .args(args)
         .current_dir(root())
         .output()
         .unwrap()
@@ -98,9 +103,11 @@ fn trained() -> &'static Trained {
             &t.config("depth.toml", |s| s),
         ));
         for mode in ["conditional", "multiplier"] {
-            ok(run(
+            let cfg = t.config(&format!("fusion-{mode}.toml"), |s| s);
+            ok(run_with(
                 env!("CARGO_BIN_EXE_fusion-train"),
-                &t.config(&format!("fusion-{mode}.toml"), |s| s),
+                &cfg,
+                &["--seed", "1"],
             ));
         }
         t
