@@ -526,7 +526,8 @@ fn existing_run_dir_and_resume_without_checkpoint_are_refused() {
 #[test]
 fn shipped_configs_parse_strictly_and_every_key_is_commented() {
     use fusion_core::config::{
-        depth::DepthTrainConfig, fusion::FusionTrainConfig, seg::SegTrainConfig,
+        datagen::DatagenConfig, depth::DepthTrainConfig, eval::EvalConfig,
+        fusion::FusionTrainConfig, seg::SegTrainConfig,
     };
     let mut n = 0;
     for profile in ["ci", "quick", "paper"] {
@@ -538,6 +539,8 @@ fn shipped_configs_parse_strictly_and_every_key_is_commented() {
                 "seg.toml" => SegTrainConfig::load(&path).map(|_| ()),
                 "depth.toml" => DepthTrainConfig::load(&path).map(|_| ()),
                 n if n.starts_with("fusion-") => FusionTrainConfig::load(&path).map(|_| ()),
+                "datagen.toml" => DatagenConfig::load(&path).map(|_| ()),
+                "eval.toml" => EvalConfig::load(&path).map(|_| ()),
                 _ => continue,
             };
             loaded.unwrap_or_else(|e| panic!("{e}"));
@@ -559,5 +562,6 @@ fn shipped_configs_parse_strictly_and_every_key_is_commented() {
             n += 1;
         }
     }
-    assert_eq!(n, 18);
+    // Per profile: datagen, seg, depth, 7 fusion heads, eval.
+    assert_eq!(n, 3 * 11);
 }
