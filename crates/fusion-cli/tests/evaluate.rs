@@ -76,7 +76,12 @@ fn eval_edit(text: String) -> String {
     let mut blocks = text.split("[[models]]");
     let mut out = blocks.next().unwrap_or_default().to_string();
     for block in blocks {
-        if block.contains("name = \"conditional\"\n") || block.contains("name = \"multiplier\"\n") {
+        let named = |want: &str| {
+            block
+                .lines()
+                .any(|l| l.split('#').next().unwrap_or("").trim() == format!("name = \"{want}\""))
+        };
+        if named("conditional") || named("multiplier") {
             out.push_str("[[models]]");
             out.push_str(block);
         } else if let Some(i) = block.find("[closed_loop]") {
