@@ -5,7 +5,8 @@
 //! - [`data`]: the on-disk dataset format every stage reads (`docs/dataset-format.md`)
 //!   and the label remap tables.
 //! - [`models`]: the segmentation net, the depth control net and the fusion heads.
-//! - [`ops`]: candle custom ops of the project's own (max-pool with a correct backward).
+//! - [`ops`]: candle custom ops of the project's own: max-pool with a correct backward,
+//!   conv2d / conv_transpose2d CPU kernels with fused bias + ReLU.
 //! - [`stages`]: one `run` per pipeline stage (datagen, ...).
 //! - [`train`]: optimiser, losses, checkpoints, sensor-failure injection.
 //! - [`eval`]: metrics, closed-loop driving, figures.

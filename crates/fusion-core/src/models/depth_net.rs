@@ -26,7 +26,7 @@ use candle_core::{bail, Module, Result, Tensor};
 use candle_nn::{conv2d, linear, Conv2d, Conv2dConfig, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use crate::ops::max_pool2d;
+use crate::ops::{conv2d_layer, detach_conv2d, detach_linear, max_pool2d, Kernels};
 
 /// Sizes of the depth net; the defaults are the paper's.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -44,6 +44,9 @@ pub struct DepthNetConfig {
     pub pool: usize,
     /// F4: neurons of fully connected layer 10.
     pub hidden: usize,
+    /// Convolution kernels: `"fused"` (the project's CPU ops, default) or
+    /// `"candle"` (candle's stock ops). Same weights, same results to ~1e-6.
+    pub kernels: Kernels,
 }
 
 impl Default for DepthNetConfig {
@@ -55,6 +58,7 @@ impl Default for DepthNetConfig {
             stride: 2,
             pool: 2,
             hidden: 10,
+            kernels: Kernels::default(),
         }
     }
 }
@@ -105,6 +109,7 @@ pub struct DepthNet {
     fc2: Linear,
     pool: usize,
     image_size: usize,
+    kernels: Kernels,
 }
 
 impl DepthNet {
@@ -133,7 +138,21 @@ impl DepthNet {
             fc2: linear(cfg.hidden, 1, c.pp("fc2"))?,
             pool: cfg.pool,
             image_size: cfg.image_size,
+            kernels: cfg.kernels,
         })
+    }
+
+    /// A copy whose weights are detached: its forward records no autograd
+    /// graph (inference). It shares the weights' storage.
+    pub fn detached(&self) -> Self {
+        Self {
+            conv1: detach_conv2d(&self.conv1),
+            conv2: detach_conv2d(&self.conv2),
+            conv3: detach_conv2d(&self.conv3),
+            fc1: detach_linear(&self.fc1),
+            fc2: detach_linear(&self.fc2),
+            ..self.clone()
+        }
     }
 
     /// Layers 1-8 and every intermediate output: `[B, 1, 128, 128] -> [B, 5, 1, 1]`.
@@ -151,26 +170,37 @@ impl DepthNet {
                 s = self.image_size
             )
         }
+        let traced = trace.is_some();
+        let k = self.kernels;
         let mut record = |name: &'static str, t: &Tensor| {
             if let Some(tr) = trace.as_deref_mut() {
                 tr.push((name, t.clone()));
             }
         };
-        let x = self.conv1.forward(x)?; // [B, 1, 128, 128] -> [B, 5, 62, 62]
-        record("conv1", &x);
-        let x = x.relu()?;
+        // (conv output, after ReLU): one fused op, unless tracing needs the
+        // conv's output before its ReLU.
+        let conv_relu = |conv: &Conv2d, x: &Tensor, traced: bool| -> Result<(Tensor, Tensor)> {
+            if traced {
+                let y = conv2d_layer(conv, x, false, k)?;
+                let r = y.relu()?;
+                Ok((y, r))
+            } else {
+                let r = conv2d_layer(conv, x, true, k)?;
+                Ok((r.clone(), r))
+            }
+        };
+        let (y, x) = conv_relu(&self.conv1, x, traced)?; // [B, 1, 128, 128] -> [B, 5, 62, 62]
+        record("conv1", &y);
         record("relu1", &x);
         let x = max_pool2d(&x, self.pool, self.pool)?; // -> [B, 5, 31, 31]
         record("pool1", &x);
-        let x = self.conv2.forward(&x)?; // -> [B, 5, 14, 14]
-        record("conv2", &x);
-        let x = x.relu()?;
+        let (y, x) = conv_relu(&self.conv2, &x, traced)?; // -> [B, 5, 14, 14]
+        record("conv2", &y);
         record("relu2", &x);
         let x = max_pool2d(&x, self.pool, self.pool)?; // -> [B, 5, 7, 7]
         record("pool2", &x);
-        let x = self.conv3.forward(&x)?; // -> [B, 5, 2, 2]
-        record("conv3", &x);
-        let x = x.relu()?;
+        let (y, x) = conv_relu(&self.conv3, &x, traced)?; // -> [B, 5, 2, 2]
+        record("conv3", &y);
         record("relu3", &x);
         let x = max_pool2d(&x, self.pool, self.pool)?; // -> [B, 5, 1, 1]
         record("pool3", &x);

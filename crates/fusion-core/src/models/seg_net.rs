@@ -33,6 +33,11 @@ use candle_nn::{
 };
 use serde::{Deserialize, Serialize};
 
+use crate::ops::{
+    conv2d_layer, conv_transpose2d_layer, detach_conv2d, detach_conv_transpose2d, detach_linear,
+    Kernels,
+};
+
 /// Sizes of the segmentation net; the defaults are the paper's / DESIGN.md's.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -48,6 +53,9 @@ pub struct SegNetConfig {
     pub embedding_dim: usize,
     /// Number of remapped training classes (8 with the default label remap).
     pub n_classes: usize,
+    /// Convolution kernels: `"fused"` (the project's CPU ops, default) or
+    /// `"candle"` (candle's stock ops). Same weights, same results to ~1e-6.
+    pub kernels: Kernels,
 }
 
 impl Default for SegNetConfig {
@@ -58,6 +66,7 @@ impl Default for SegNetConfig {
             channels: vec![16, 32, 64, 128],
             embedding_dim: 64,
             n_classes: 8,
+            kernels: Kernels::default(),
         }
     }
 }
@@ -104,6 +113,7 @@ pub struct SegNet {
     in_channels: usize,
     image_size: usize,
     embedding_dim: usize,
+    kernels: Kernels,
 }
 
 impl SegNet {
@@ -163,7 +173,31 @@ impl SegNet {
             in_channels: cfg.in_channels,
             image_size: cfg.image_size,
             embedding_dim: cfg.embedding_dim,
+            kernels: cfg.kernels,
         })
+    }
+
+    /// A copy whose weights are detached: its forward records no autograd
+    /// graph (inference). It shares the weights' storage.
+    pub fn detached(&self) -> Self {
+        Self {
+            convs: self.convs.iter().map(detach_conv2d).collect(),
+            enc_fc: detach_linear(&self.enc_fc),
+            dec_fc: detach_linear(&self.dec_fc),
+            deconvs: self.deconvs.iter().map(detach_conv_transpose2d).collect(),
+            ..self.clone()
+        }
+    }
+
+    /// `conv{i}` + ReLU.
+    fn conv(&self, i: usize, x: &Tensor) -> Result<Tensor> {
+        conv2d_layer(&self.convs[i], x, true, self.kernels)
+    }
+
+    /// `deconv{i}`, + ReLU except after the last.
+    fn deconv(&self, i: usize, x: &Tensor) -> Result<Tensor> {
+        let relu = i + 1 < self.deconvs.len();
+        conv_transpose2d_layer(&self.deconvs[i], x, relu, self.kernels)
     }
 
     fn check_input(&self, x: &Tensor) -> Result<()> {
@@ -183,8 +217,8 @@ impl SegNet {
     pub fn encode(&self, x: &Tensor) -> Result<Tensor> {
         self.check_input(x)?;
         let mut x = x.clone();
-        for conv in &self.convs {
-            x = conv.forward(&x)?.relu()?; // [B, c, s, s] -> [B, 2c, s/2, s/2]
+        for i in 0..self.convs.len() {
+            x = self.conv(i, &x)?; // [B, c, s, s] -> [B, 2c, s/2, s/2]
         }
         let x = x.flatten_from(1)?; // [B, 128, 8, 8] -> [B, 8192]
         self.enc_fc.forward(&x) // [B, 8192] -> [B, 64]
@@ -203,12 +237,8 @@ impl SegNet {
         let (c, s) = self.bottleneck;
         let mut x = self.dec_fc.forward(z)?.relu()?; // [B, 64] -> [B, 8192]
         x = x.reshape((b, c, s, s))?; // -> [B, 128, 8, 8]
-        let last = self.deconvs.len() - 1;
-        for (i, deconv) in self.deconvs.iter().enumerate() {
-            x = deconv.forward(&x)?; // [B, c, s, s] -> [B, c/2, 2s, 2s]
-            if i < last {
-                x = x.relu()?;
-            }
+        for i in 0..self.deconvs.len() {
+            x = self.deconv(i, &x)?; // [B, c, s, s] -> [B, c/2, 2s, 2s]
         }
         Ok(x) // [B, C, 128, 128]
     }
@@ -219,8 +249,8 @@ impl SegNet {
         self.check_input(x)?;
         let mut out = Vec::new();
         let mut h = x.clone();
-        for (i, conv) in self.convs.iter().enumerate() {
-            h = conv.forward(&h)?.relu()?;
+        for i in 0..self.convs.len() {
+            h = self.conv(i, &h)?;
             out.push((format!("conv{}", i + 1), h.clone()));
         }
         let f = h.flatten_from(1)?;
@@ -232,12 +262,8 @@ impl SegNet {
         out.push(("decoder.fc".into(), d.clone()));
         let mut d = d.reshape((z.dim(0)?, c, s, s))?;
         out.push(("reshape".into(), d.clone()));
-        let last = self.deconvs.len() - 1;
-        for (i, deconv) in self.deconvs.iter().enumerate() {
-            d = deconv.forward(&d)?;
-            if i < last {
-                d = d.relu()?;
-            }
+        for i in 0..self.deconvs.len() {
+            d = self.deconv(i, &d)?;
             out.push((format!("deconv{}", i + 1), d.clone()));
         }
         Ok(out)

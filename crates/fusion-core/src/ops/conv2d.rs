@@ -1,0 +1,275 @@
+//! 2-D convolution with bias and optional fused ReLU, forward and backward, as a
+//! candle `CustomOp3` over `(x, weight, bias)` for f32 on the CPU.
+//!
+//! Shapes (PyTorch's `nn.Conv2d`, square kernel, groups = dilation = 1):
+//! `x [B, Ci, H, W]`, `weight [Co, Ci, k, k]`, `bias [Co]` ->
+//! `y [B, Co, Ho, Wo]`, `Ho = (H + 2p - k) / s + 1`; `y = relu?(conv(x) + bias)`.
+//!
+//! Kernel, per sample (samples split over rayon's threads):
+//! forward `col = im2col(x_b)` `[Ci k k, Ho Wo]`, `y_b = W [Co, Ci k k] col + bias`
+//! (one GEMM, bias pre-filled into the output), ReLU in place.
+//! Backward in one pass from the saved output: `g = grad * (y > 0)`,
+//! `db += rowsum(g)`, `dW += g col^T`, and only when `x` is part of the graph
+//! (not for a first layer fed with plain data) `dx_b = col2im(W^T g)`. dW and
+//! db are reduced over per-thread partials. `col` lives in a per-thread scratch
+//! buffer, re-made in the backward rather than kept from the forward.
+//!
+//! [`conv2d`] falls back to candle's own ops for other devices and dtypes.
+
+use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::cpu::{
+    batch_ranges, f32_slice, fill_bias, relu_grad_and_bias, relu_in_place, tensor_f32, with_scratch,
+};
+use super::gemm::{matmul, Mat};
+use super::im2col::Geometry;
+
+/// `relu?(conv2d(x, weight) + bias)`, trainable. Custom kernel for contiguous
+/// f32 CPU tensors, candle's `conv2d` otherwise.
+pub fn conv2d(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    stride: usize,
+    padding: usize,
+    relu: bool,
+) -> Result<Tensor> {
+    let op = Conv2dOp {
+        stride,
+        padding,
+        relu,
+    };
+    if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
+        x.contiguous()?
+            .apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)
+    } else {
+        conv2d_stock(x, weight, bias, stride, padding, relu)
+    }
+}
+
+/// The same computation with candle's stock ops (any device).
+pub fn conv2d_stock(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    stride: usize,
+    padding: usize,
+    relu: bool,
+) -> Result<Tensor> {
+    let co = bias.dim(0)?;
+    let y = x
+        .conv2d(weight, padding, stride, 1, 1)?
+        .broadcast_add(&bias.reshape((1, co, 1, 1))?)?;
+    if relu {
+        y.relu()
+    } else {
+        Ok(y)
+    }
+}
+
+/// The op; prefer [`conv2d`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Conv2dOp {
+    pub stride: usize,
+    pub padding: usize,
+    pub relu: bool,
+}
+
+const NAME: &str = "fusion-conv2d";
+
+/// Sizes of one call, checked against each other.
+#[derive(Debug, Clone, Copy)]
+struct Dims {
+    b: usize,
+    co: usize,
+    g: Geometry,
+}
+
+impl Conv2dOp {
+    fn dims(&self, x: &Layout, w: &Layout, bias: &Layout) -> Result<Dims> {
+        let (b, ci, h, wd) = x.shape().dims4()?;
+        let (co, wci, k, k2) = w.shape().dims4()?;
+        if wci != ci || k != k2 {
+            bail!(
+                "{NAME}: weight {:?} does not fit input {:?} (want [Co, {ci}, k, k])",
+                w.shape().dims(),
+                x.shape().dims()
+            )
+        }
+        if bias.shape().dims() != [co] {
+            bail!("{NAME}: bias {:?}, want [{co}]", bias.shape().dims())
+        }
+        let Some(g) = Geometry::conv(ci, h, wd, k, self.stride, self.padding) else {
+            bail!(
+                "{NAME}: kernel {k} stride {} padding {} does not fit {h}x{wd}",
+                self.stride,
+                self.padding
+            )
+        };
+        Ok(Dims { b, co, g })
+    }
+}
+
+/// Forward of one sample: `y_b [Co, Ho Wo]`.
+fn forward_sample(d: &Dims, relu: bool, x_b: &[f32], w: &[f32], bias: &[f32], y_b: &mut [f32]) {
+    let (kk, n) = (d.g.rows(), d.g.cols());
+    with_scratch([kk * n], |[col]| {
+        d.g.im2col(x_b, col);
+        fill_bias(y_b, bias, n);
+        matmul(y_b, Mat::rows(w, d.co, kk), Mat::rows(col, kk, n), true);
+    });
+    if relu {
+        relu_in_place(y_b);
+    }
+}
+
+impl CustomOp3 for Conv2dOp {
+    fn name(&self) -> &'static str {
+        NAME
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let d = self.dims(l1, l2, l3)?;
+        let x = f32_slice(s1, l1, NAME, "input")?;
+        let w = f32_slice(s2, l2, NAME, "weight")?;
+        let bias = f32_slice(s3, l3, NAME, "bias")?;
+        let per_out = d.co * d.g.cols();
+        let mut y = vec![0.0f32; d.b * per_out];
+        y.par_chunks_mut(per_out)
+            .zip(x.par_chunks(d.g.input_len()))
+            .for_each(|(y_b, x_b)| forward_sample(&d, self.relu, x_b, w, bias, y_b));
+        Ok((CpuStorage::F32(y), Shape::from((d.b, d.co, d.g.ho, d.g.wo))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        bias: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let need_dx = x.track_op();
+        let need_dw = w.track_op() || bias.track_op();
+        if !need_dx && !need_dw {
+            return Ok((None, None, None));
+        }
+        let back = Conv2dBackward {
+            op: *self,
+            weight: w.clone(),
+            need_dx,
+        };
+        let flat = x.apply_op3_no_bwd(res, &grad.contiguous()?, &back)?;
+        let mut at = 0;
+        let dx = if need_dx {
+            at = x.elem_count();
+            Some(flat.narrow(0, 0, at)?.reshape(x.shape())?)
+        } else {
+            None
+        };
+        let (dw, db) = if need_dw {
+            let dw = flat.narrow(0, at, w.elem_count())?.reshape(w.shape())?;
+            let db = flat.narrow(0, at + w.elem_count(), bias.elem_count())?;
+            (Some(dw), Some(db))
+        } else {
+            (None, None)
+        };
+        Ok((dx, dw, db))
+    }
+}
+
+/// `(x, y, grad_y) -> [dx (if needed), dW, db]` flattened into one vector.
+struct Conv2dBackward {
+    op: Conv2dOp,
+    weight: Tensor,
+    need_dx: bool,
+}
+
+impl CustomOp3 for Conv2dBackward {
+    fn name(&self) -> &'static str {
+        "fusion-conv2d-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let w = tensor_f32(&self.weight, NAME, "weight")?;
+        let (co, _, _, _) = self.weight.dims4()?;
+        let bias_layout = Layout::contiguous(co);
+        let d = self.op.dims(l1, self.weight.layout(), &bias_layout)?;
+        if l2.shape().dims() != [d.b, d.co, d.g.ho, d.g.wo] || l3.shape() != l2.shape() {
+            bail!(
+                "{NAME} backward: output {:?} / gradient {:?} do not match the input",
+                l2.shape().dims(),
+                l3.shape().dims()
+            )
+        }
+        let x = f32_slice(s1, l1, NAME, "input")?;
+        let y = f32_slice(s2, l2, NAME, "output")?;
+        let gy = f32_slice(s3, l3, NAME, "gradient")?;
+        let (kk, n, per_in) = (d.g.rows(), d.g.cols(), d.g.input_len());
+        let per_out = d.co * n;
+        let dx_len = if self.need_dx { d.b * per_in } else { 0 };
+        let dw_len = d.co * kk;
+        let mut out = vec![0.0f32; dx_len + dw_len + d.co];
+        let (dx_all, dwb) = out.split_at_mut(dx_len);
+        let ranges = batch_ranges(d.b);
+        // One (dx chunk, range) per thread; each returns its dW/db partial.
+        let mut dx_chunks: Vec<&mut [f32]> = Vec::with_capacity(ranges.len());
+        let mut rest = dx_all;
+        for r in &ranges {
+            let len = if self.need_dx { r.len() * per_in } else { 0 };
+            let (head, tail) = std::mem::take(&mut rest).split_at_mut(len);
+            dx_chunks.push(head);
+            rest = tail;
+        }
+        let relu = self.op.relu;
+        let partials: Vec<Vec<f32>> = dx_chunks
+            .into_par_iter()
+            .zip(ranges.into_par_iter())
+            .map(|(dx_chunk, range)| {
+                let mut acc = vec![0.0f32; dw_len + d.co];
+                let (dw, db) = acc.split_at_mut(dw_len);
+                with_scratch([kk * n, per_out, kk * n], |[col, g, dcol]| {
+                    for (j, i) in range.enumerate() {
+                        let x_b = &x[i * per_in..(i + 1) * per_in];
+                        let o = i * per_out..(i + 1) * per_out;
+                        relu_grad_and_bias(&gy[o.clone()], &y[o], relu, n, g, db);
+                        d.g.im2col(x_b, col);
+                        // dW [Co, kk] += g [Co, n] * col^T [n, kk]
+                        matmul(dw, Mat::rows(g, d.co, n), Mat::cols(col, n, kk), true);
+                        if self.need_dx {
+                            // dcol [kk, n] = W^T [kk, Co] * g [Co, n]
+                            matmul(dcol, Mat::cols(&w, kk, d.co), Mat::rows(g, d.co, n), false);
+                            let dx_b = &mut dx_chunk[j * per_in..(j + 1) * per_in];
+                            d.g.col2im(dcol, dx_b);
+                        }
+                    }
+                });
+                acc
+            })
+            .collect();
+        for p in &partials {
+            for (a, v) in dwb.iter_mut().zip(p) {
+                *a += v;
+            }
+        }
+        let len = out.len();
+        Ok((CpuStorage::F32(out), Shape::from(len)))
+    }
+}

@@ -1,0 +1,285 @@
+//! 2-D transposed convolution with bias and optional fused ReLU, forward and
+//! backward, as a candle `CustomOp3` over `(x, weight, bias)` for f32 on the CPU.
+//!
+//! Shapes (PyTorch's `nn.ConvTranspose2d`, square kernel, output_padding =
+//! dilation = 0/1, groups = 1): `x [B, Ci, H, W]`, `weight [Ci, Co, k, k]`,
+//! `bias [Co]` -> `y [B, Co, Ho, Wo]`, `Ho = (H - 1) s - 2p + k`.
+//!
+//! A transposed conv is the adjoint of the conv from `[Co, Ho, Wo]` to
+//! `[Ci, H, W]` with the same weight, so it uses that conv's column geometry
+//! (`rows = Co k k`, `cols = H W`). Per sample (samples split over threads):
+//! forward `col = W^T x_b` (`[Co k k, Ci] [Ci, H W]`, one GEMM), `y_b = bias +
+//! col2im(col)`, ReLU. Backward from the saved output: `g = grad * (y > 0)`,
+//! `db += rowsum(g)`, `dcol = im2col(g)`, `dW += x_b dcol^T`, and if `x` is in
+//! the graph `dx_b = W dcol`.
+//!
+//! [`conv_transpose2d`] falls back to candle's own ops for other devices and
+//! dtypes.
+
+use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::cpu::{
+    batch_ranges, f32_slice, fill_bias, relu_grad_and_bias, relu_in_place, tensor_f32, with_scratch,
+};
+use super::gemm::{matmul, Mat};
+use super::im2col::Geometry;
+
+/// `relu?(conv_transpose2d(x, weight) + bias)`, trainable. Custom kernel for
+/// f32 CPU tensors, candle's `conv_transpose2d` otherwise.
+pub fn conv_transpose2d(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    stride: usize,
+    padding: usize,
+    relu: bool,
+) -> Result<Tensor> {
+    let op = ConvTranspose2dOp {
+        stride,
+        padding,
+        relu,
+    };
+    if x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
+        x.contiguous()?
+            .apply_op3(&weight.contiguous()?, &bias.contiguous()?, op)
+    } else {
+        conv_transpose2d_stock(x, weight, bias, stride, padding, relu)
+    }
+}
+
+/// The same computation with candle's stock ops (any device).
+pub fn conv_transpose2d_stock(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    stride: usize,
+    padding: usize,
+    relu: bool,
+) -> Result<Tensor> {
+    let co = bias.dim(0)?;
+    let y = x
+        .conv_transpose2d(weight, padding, 0, stride, 1)?
+        .broadcast_add(&bias.reshape((1, co, 1, 1))?)?;
+    if relu {
+        y.relu()
+    } else {
+        Ok(y)
+    }
+}
+
+/// The op; prefer [`conv_transpose2d`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConvTranspose2dOp {
+    pub stride: usize,
+    pub padding: usize,
+    pub relu: bool,
+}
+
+const NAME: &str = "fusion-conv-transpose2d";
+
+#[derive(Debug, Clone, Copy)]
+struct Dims {
+    b: usize,
+    ci: usize,
+    /// The adjoint conv: from `[Co, Ho, Wo]` (its "input") to `[Ci, H, W]`.
+    g: Geometry,
+}
+
+impl ConvTranspose2dOp {
+    fn dims(&self, x: &Layout, w: &Layout, bias: &Layout) -> Result<Dims> {
+        let (b, ci, h, wd) = x.shape().dims4()?;
+        let (wci, co, k, k2) = w.shape().dims4()?;
+        if wci != ci || k != k2 {
+            bail!(
+                "{NAME}: weight {:?} does not fit input {:?} (want [{ci}, Co, k, k])",
+                w.shape().dims(),
+                x.shape().dims()
+            )
+        }
+        if bias.shape().dims() != [co] {
+            bail!("{NAME}: bias {:?}, want [{co}]", bias.shape().dims())
+        }
+        let (s, p) = (self.stride, self.padding);
+        let size = |n: usize| ((n.max(1) - 1) * s + k).checked_sub(2 * p);
+        let (Some(ho), Some(wo)) = (size(h), size(wd)) else {
+            bail!("{NAME}: padding {p} too large for kernel {k}")
+        };
+        match Geometry::conv(co, ho, wo, k, s, p) {
+            Some(g) if g.ho == h && g.wo == wd && h > 0 && wd > 0 => Ok(Dims { b, ci, g }),
+            _ => bail!("{NAME}: kernel {k} stride {s} padding {p} does not fit {h}x{wd}"),
+        }
+    }
+}
+
+impl CustomOp3 for ConvTranspose2dOp {
+    fn name(&self) -> &'static str {
+        NAME
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let d = self.dims(l1, l2, l3)?;
+        let x = f32_slice(s1, l1, NAME, "input")?;
+        let w = f32_slice(s2, l2, NAME, "weight")?;
+        let bias = f32_slice(s3, l3, NAME, "bias")?;
+        let (rows, n) = (d.g.rows(), d.g.cols());
+        let per_in = d.ci * n;
+        let per_out = d.g.input_len();
+        let plane = d.g.h * d.g.w;
+        let mut y = vec![0.0f32; d.b * per_out];
+        y.par_chunks_mut(per_out)
+            .zip(x.par_chunks(per_in))
+            .for_each(|(y_b, x_b)| {
+                with_scratch([rows * n], |[col]| {
+                    // col [Co k k, H W] = W^T [Co k k, Ci] * x_b [Ci, H W]
+                    matmul(
+                        col,
+                        Mat::cols(w, rows, d.ci),
+                        Mat::rows(x_b, d.ci, n),
+                        false,
+                    );
+                    fill_bias(y_b, bias, plane);
+                    d.g.col2im(col, y_b);
+                });
+                if self.relu {
+                    relu_in_place(y_b);
+                }
+            });
+        Ok((CpuStorage::F32(y), Shape::from((d.b, d.g.c, d.g.h, d.g.w))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        bias: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let need_dx = x.track_op();
+        let need_dw = w.track_op() || bias.track_op();
+        if !need_dx && !need_dw {
+            return Ok((None, None, None));
+        }
+        let back = ConvTranspose2dBackward {
+            op: *self,
+            weight: w.clone(),
+            need_dx,
+        };
+        let flat = x.apply_op3_no_bwd(res, &grad.contiguous()?, &back)?;
+        let mut at = 0;
+        let dx = if need_dx {
+            at = x.elem_count();
+            Some(flat.narrow(0, 0, at)?.reshape(x.shape())?)
+        } else {
+            None
+        };
+        let (dw, db) = if need_dw {
+            let dw = flat.narrow(0, at, w.elem_count())?.reshape(w.shape())?;
+            let db = flat.narrow(0, at + w.elem_count(), bias.elem_count())?;
+            (Some(dw), Some(db))
+        } else {
+            (None, None)
+        };
+        Ok((dx, dw, db))
+    }
+}
+
+/// `(x, y, grad_y) -> [dx (if needed), dW, db]` flattened into one vector.
+struct ConvTranspose2dBackward {
+    op: ConvTranspose2dOp,
+    weight: Tensor,
+    need_dx: bool,
+}
+
+impl CustomOp3 for ConvTranspose2dBackward {
+    fn name(&self) -> &'static str {
+        "fusion-conv-transpose2d-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let w = tensor_f32(&self.weight, NAME, "weight")?;
+        let (_, co, _, _) = self.weight.dims4()?;
+        let bias_layout = Layout::contiguous(co);
+        let d = self.op.dims(l1, self.weight.layout(), &bias_layout)?;
+        if l2.shape().dims() != [d.b, d.g.c, d.g.h, d.g.w] || l3.shape() != l2.shape() {
+            bail!(
+                "{NAME} backward: output {:?} / gradient {:?} do not match the input",
+                l2.shape().dims(),
+                l3.shape().dims()
+            )
+        }
+        let x = f32_slice(s1, l1, NAME, "input")?;
+        let y = f32_slice(s2, l2, NAME, "output")?;
+        let gy = f32_slice(s3, l3, NAME, "gradient")?;
+        let (rows, n) = (d.g.rows(), d.g.cols());
+        let (per_in, per_out) = (d.ci * n, d.g.input_len());
+        let plane = d.g.h * d.g.w;
+        let dx_len = if self.need_dx { d.b * per_in } else { 0 };
+        let dw_len = d.ci * rows;
+        let mut out = vec![0.0f32; dx_len + dw_len + co];
+        let (dx_all, dwb) = out.split_at_mut(dx_len);
+        let ranges = batch_ranges(d.b);
+        let mut dx_chunks: Vec<&mut [f32]> = Vec::with_capacity(ranges.len());
+        let mut rest = dx_all;
+        for r in &ranges {
+            let len = if self.need_dx { r.len() * per_in } else { 0 };
+            let (head, tail) = std::mem::take(&mut rest).split_at_mut(len);
+            dx_chunks.push(head);
+            rest = tail;
+        }
+        let relu = self.op.relu;
+        let partials: Vec<Vec<f32>> = dx_chunks
+            .into_par_iter()
+            .zip(ranges.into_par_iter())
+            .map(|(dx_chunk, range)| {
+                let mut acc = vec![0.0f32; dw_len + co];
+                let (dw, db) = acc.split_at_mut(dw_len);
+                with_scratch([per_out, rows * n], |[g, dcol]| {
+                    for (j, i) in range.enumerate() {
+                        let x_b = &x[i * per_in..(i + 1) * per_in];
+                        let o = i * per_out..(i + 1) * per_out;
+                        relu_grad_and_bias(&gy[o.clone()], &y[o], relu, plane, g, db);
+                        d.g.im2col(g, dcol);
+                        // dW [Ci, Co k k] += x_b [Ci, H W] * dcol^T [H W, Co k k]
+                        matmul(dw, Mat::rows(x_b, d.ci, n), Mat::cols(dcol, n, rows), true);
+                        if self.need_dx {
+                            // dx_b [Ci, H W] = W [Ci, Co k k] * dcol [Co k k, H W]
+                            let dx_b = &mut dx_chunk[j * per_in..(j + 1) * per_in];
+                            matmul(
+                                dx_b,
+                                Mat::rows(&w, d.ci, rows),
+                                Mat::rows(dcol, rows, n),
+                                false,
+                            );
+                        }
+                    }
+                });
+                acc
+            })
+            .collect();
+        for p in &partials {
+            for (a, v) in dwb.iter_mut().zip(p) {
+                *a += v;
+            }
+        }
+        let len = out.len();
+        Ok((CpuStorage::F32(out), Shape::from(len)))
+    }
+}

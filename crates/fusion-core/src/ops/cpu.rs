@@ -1,0 +1,142 @@
+//! Glue shared by the CPU convolution kernels: contiguous f32 views of candle
+//! storages, per-thread scratch buffers, and the batch split over rayon threads.
+
+use std::cell::RefCell;
+
+use candle_core::backend::BackendStorage;
+use candle_core::{bail, CpuStorage, Layout, Result, Storage, Tensor};
+
+/// The f32 elements of a contiguous CPU storage.
+pub fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str, what: &str) -> Result<&'a [f32]> {
+    let data = match s {
+        CpuStorage::F32(v) => v.as_slice(),
+        s => bail!("{op}: {what} must be f32, got {:?}", s.dtype()),
+    };
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => bail!("{op}: {what} must be contiguous"),
+    }
+}
+
+/// A copy of a small CPU f32 tensor's elements in row-major order (weights).
+pub fn tensor_f32(t: &Tensor, op: &str, what: &str) -> Result<Vec<f32>> {
+    let (storage, layout) = t.storage_and_layout();
+    match &*storage {
+        Storage::Cpu(s) => Ok(f32_slice(s, layout, op, what)?.to_vec()),
+        _ => bail!("{op}: {what} must be on the CPU"),
+    }
+}
+
+thread_local! {
+    /// One growable buffer per thread, reused across calls (rayon's workers live
+    /// as long as the process, so after the first step nothing is allocated).
+    static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// Runs `f` on this thread's scratch buffer cut into pieces of the given
+/// lengths. Their contents on entry are unspecified (old values). Re-entrant:
+/// a nested call gets a fresh buffer.
+pub fn with_scratch<R, const N: usize>(
+    lens: [usize; N],
+    f: impl FnOnce([&mut [f32]; N]) -> R,
+) -> R {
+    let total: usize = lens.iter().sum();
+    let mut buf = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
+    if buf.len() < total {
+        buf.resize(total, 0.0);
+    }
+    let r = {
+        let mut rest: &mut [f32] = &mut buf[..total];
+        let parts = lens.map(|n| {
+            let (head, tail) = std::mem::take(&mut rest).split_at_mut(n);
+            rest = tail;
+            head
+        });
+        f(parts)
+    };
+    SCRATCH.with(|s| {
+        let mut s = s.borrow_mut();
+        if s.len() < buf.len() {
+            *s = buf;
+        }
+    });
+    r
+}
+
+/// Splits `0..n` samples into at most one contiguous range per rayon thread.
+pub fn batch_ranges(n: usize) -> Vec<std::ops::Range<usize>> {
+    let parts = rayon::current_num_threads().clamp(1, n.max(1));
+    let per = n.div_ceil(parts).max(1);
+    (0..n).step_by(per).map(|a| a..(a + per).min(n)).collect()
+}
+
+/// `g = grad * (y > 0)` when `relu`, else a copy of `grad`; also adds each
+/// channel's sum of `g` to `db` (`g` and `grad` are `[c, n]`).
+pub fn relu_grad_and_bias(
+    grad: &[f32],
+    y: &[f32],
+    relu: bool,
+    n: usize,
+    g: &mut [f32],
+    db: &mut [f32],
+) {
+    for (c, dbc) in db.iter_mut().enumerate() {
+        let r = c * n..(c + 1) * n;
+        let (gs, ys, out) = (&grad[r.clone()], &y[r.clone()], &mut g[r]);
+        let mut sum = 0.0f32;
+        if relu {
+            for ((o, &gv), &yv) in out.iter_mut().zip(gs).zip(ys) {
+                let v = if yv > 0.0 { gv } else { 0.0 };
+                *o = v;
+                sum += v;
+            }
+        } else {
+            for (o, &gv) in out.iter_mut().zip(gs) {
+                *o = gv;
+                sum += gv;
+            }
+        }
+        *dbc += sum;
+    }
+}
+
+/// Fills each channel of `y` (`[c, n]`) with its bias.
+pub fn fill_bias(y: &mut [f32], bias: &[f32], n: usize) {
+    for (yc, &b) in y.chunks_exact_mut(n).zip(bias) {
+        yc.fill(b);
+    }
+}
+
+/// `max(y, 0)` in place.
+pub fn relu_in_place(y: &mut [f32]) {
+    for v in y {
+        *v = v.max(0.0);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scratch_pieces_have_the_asked_lengths_and_nest() {
+        with_scratch([3, 5], |[a, b]| {
+            assert_eq!((a.len(), b.len()), (3, 5));
+            a.fill(1.0);
+            with_scratch([4], |[c]| {
+                assert_eq!(c.len(), 4);
+                c.fill(2.0);
+            });
+            assert!(a.iter().all(|&v| v == 1.0));
+        });
+    }
+
+    #[test]
+    fn batch_ranges_cover_every_sample_once() {
+        for n in [0, 1, 2, 3, 7, 32] {
+            let r = batch_ranges(n);
+            let all: Vec<usize> = r.into_iter().flatten().collect();
+            assert_eq!(all, (0..n).collect::<Vec<_>>());
+        }
+    }
+}

@@ -1,0 +1,255 @@
+//! The custom CPU kernels against candle's stock ops: forward outputs and
+//! input / weight / bias gradients on random inputs of every shape the models
+//! use, and short training runs of both conv nets with either kernel set.
+//!
+//! Tolerance: `max |ours - stock| <= 1e-4 * max |stock|` per tensor (relative to
+//! the tensor's largest magnitude; elementwise relative error is meaningless
+//! for entries near zero). Summation orders differ, so bit equality is not
+//! expected.
+
+use candle_core::{DType, Device, Module, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
+use fusion_core::models::{init_pytorch_default, DepthNet, DepthNetConfig, SegNet, SegNetConfig};
+use fusion_core::ops::{conv2d, conv2d_stock, conv_transpose2d, conv_transpose2d_stock, Kernels};
+use fusion_core::train::{huber, pixel_cross_entropy, AdamW, AdamWConfig};
+use fusion_sim::Rng;
+
+fn randn(rng: &mut Rng, shape: &[usize], scale: f64) -> Tensor {
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| (rng.normal() * scale) as f32).collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+/// `max |a - b| / max |b|`.
+fn rel_diff(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims());
+    let d = (a - b).unwrap().abs().unwrap().max_all().unwrap();
+    let m = b.abs().unwrap().max_all().unwrap();
+    d.to_scalar::<f32>().unwrap() / m.to_scalar::<f32>().unwrap().max(1e-20)
+}
+
+type Op = fn(&Tensor, &Tensor, &Tensor, usize, usize, bool) -> candle_core::Result<Tensor>;
+
+/// Forward and every gradient of `ours` vs `stock` on one random problem.
+/// `x_is_data`: the input is plain data (a first layer), so no input gradient
+/// may be produced.
+#[allow(clippy::too_many_arguments)]
+fn compare(
+    what: &str,
+    ours: Op,
+    stock: Op,
+    x_shape: &[usize],
+    w_shape: &[usize],
+    (s, p, relu): (usize, usize, bool),
+    x_is_data: bool,
+    seed: u64,
+) {
+    let mut rng = Rng::new(seed);
+    let x = randn(&mut rng, x_shape, 1.0);
+    let fan: usize = w_shape[1..].iter().product();
+    let w = Var::from_tensor(&randn(&mut rng, w_shape, 1.0 / (fan as f64).sqrt())).unwrap();
+    let co = if what.contains("transpose") {
+        w_shape[1]
+    } else {
+        w_shape[0]
+    };
+    let b = Var::from_tensor(&randn(&mut rng, &[co], 0.1)).unwrap();
+    let xv = Var::from_tensor(&x).unwrap();
+    let xin = if x_is_data {
+        x.clone()
+    } else {
+        xv.as_tensor().clone()
+    };
+
+    let y1 = ours(&xin, w.as_tensor(), b.as_tensor(), s, p, relu).unwrap();
+    let y2 = stock(&xin, w.as_tensor(), b.as_tensor(), s, p, relu).unwrap();
+    let r = randn(&mut rng, y2.dims(), 1.0);
+    let e = rel_diff(&y1, &y2);
+    assert!(e <= 1e-4, "{what} {x_shape:?}: forward off by {e}");
+
+    let g1 = (&y1 * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    let g2 = (&y2 * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    for (name, var) in [("weight", &w), ("bias", &b)] {
+        let e = rel_diff(g1.get(var).unwrap(), g2.get(var).unwrap());
+        assert!(e <= 1e-4, "{what} {x_shape:?}: {name} gradient off by {e}");
+    }
+    if x_is_data {
+        assert!(g1.get(&x).is_none(), "{what}: gradient of plain input data");
+    } else {
+        let e = rel_diff(g1.get(&xv).unwrap(), g2.get(&xv).unwrap());
+        assert!(e <= 1e-4, "{what} {x_shape:?}: input gradient off by {e}");
+    }
+}
+
+#[test]
+fn conv2d_matches_candle_on_every_model_shape() {
+    // Seg encoder: k4 s2 p1, 3-16-32-64-128, 128x128 down to 16x16 inputs.
+    let seg = [(3, 16, 128), (16, 32, 64), (32, 64, 32), (64, 128, 16)];
+    for (i, (ci, co, h)) in seg.into_iter().enumerate() {
+        for relu in [true, false] {
+            let first = i == 0;
+            compare(
+                "conv2d",
+                conv2d,
+                conv2d_stock,
+                &[3, ci, h, h],
+                &[co, ci, 4, 4],
+                (2, 1, relu),
+                first,
+                i as u64,
+            );
+        }
+    }
+    // Depth perception: k5 s2 p0, 5 filters, on 128, 31 and 7.
+    for (i, (ci, h)) in [(1, 128), (5, 31), (5, 7)].into_iter().enumerate() {
+        for relu in [true, false] {
+            compare(
+                "conv2d",
+                conv2d,
+                conv2d_stock,
+                &[3, ci, h, h],
+                &[5, ci, 5, 5],
+                (2, 0, relu),
+                i == 0,
+                10 + i as u64,
+            );
+        }
+    }
+    // The first layer with an input that does need its gradient, batch 1.
+    compare(
+        "conv2d",
+        conv2d,
+        conv2d_stock,
+        &[1, 1, 128, 128],
+        &[5, 1, 5, 5],
+        (2, 0, true),
+        false,
+        20,
+    );
+    compare(
+        "conv2d",
+        conv2d,
+        conv2d_stock,
+        &[1, 3, 128, 128],
+        &[16, 3, 4, 4],
+        (2, 1, true),
+        false,
+        21,
+    );
+}
+
+#[test]
+fn conv_transpose2d_matches_candle_on_every_model_shape() {
+    // Seg decoder: k4 s2 p1, 128-64-32-16-8 classes, 8x8 up to 128x128; ReLU
+    // on all but the last.
+    let dec = [(128, 64, 8), (64, 32, 16), (32, 16, 32), (16, 8, 64)];
+    for (i, (ci, co, h)) in dec.into_iter().enumerate() {
+        for relu in [true, false] {
+            compare(
+                "conv_transpose2d",
+                conv_transpose2d,
+                conv_transpose2d_stock,
+                &[3, ci, h, h],
+                &[ci, co, 4, 4],
+                (2, 1, relu),
+                false,
+                30 + i as u64,
+            );
+        }
+    }
+    compare(
+        "conv_transpose2d",
+        conv_transpose2d,
+        conv_transpose2d_stock,
+        &[2, 3, 5, 6],
+        &[3, 2, 3, 3],
+        (1, 1, true),
+        true,
+        40,
+    );
+}
+
+#[test]
+fn custom_ops_reject_mismatched_shapes() {
+    let dev = Device::Cpu;
+    let x = Tensor::zeros((1, 3, 8, 8), DType::F32, &dev).unwrap();
+    let w = Tensor::zeros((4, 2, 3, 3), DType::F32, &dev).unwrap();
+    let b = Tensor::zeros(4, DType::F32, &dev).unwrap();
+    assert!(conv2d(&x, &w, &b, 1, 0, false).is_err());
+    let w = Tensor::zeros((4, 3, 9, 9), DType::F32, &dev).unwrap();
+    assert!(conv2d(&x, &w, &b, 1, 0, false).is_err());
+    let w = Tensor::zeros((2, 4, 3, 3), DType::F32, &dev).unwrap();
+    assert!(conv_transpose2d(&x, &w, &b, 1, 0, false).is_err());
+}
+
+fn build<T>(seed: u64, f: impl FnOnce(VarBuilder) -> candle_core::Result<T>) -> (VarMap, T) {
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    let model = f(vb).unwrap();
+    init_pytorch_default(&vm, &mut Rng::new(seed)).unwrap();
+    (vm, model)
+}
+
+/// Loss after each of `steps` AdamW steps on one fixed batch.
+fn train_losses<M>(
+    steps: usize,
+    make: impl FnOnce(VarBuilder) -> candle_core::Result<M>,
+    loss: impl Fn(&M) -> Tensor,
+) -> Vec<f32> {
+    let (vm, net) = build(7, make);
+    let mut opt = AdamW::from_varmap(&vm, AdamWConfig::default()).unwrap();
+    (0..steps)
+        .map(|_| {
+            let l = loss(&net);
+            opt.backward_step(&l).unwrap();
+            l.to_scalar::<f32>().unwrap()
+        })
+        .collect()
+}
+
+#[test]
+fn depth_net_trains_to_the_same_loss_with_either_kernels() {
+    let mut rng = Rng::new(3);
+    let x = randn(&mut rng, &[16, 1, 128, 128], 1.0).abs().unwrap();
+    let y = randn(&mut rng, &[16, 1], 0.5);
+    let run = |kernels| {
+        let cfg = DepthNetConfig {
+            kernels,
+            ..Default::default()
+        };
+        train_losses(
+            30,
+            |vb| DepthNet::new(&cfg, vb),
+            |n| huber(&n.forward(&x).unwrap(), &y).unwrap(),
+        )
+    };
+    let (fused, stock) = (run(Kernels::Fused), run(Kernels::Candle));
+    assert!(fused[29] < fused[0], "fused did not learn: {fused:?}");
+    for (i, (a, b)) in fused.iter().zip(&stock).enumerate() {
+        assert!(
+            (a - b).abs() <= 1e-4 * b.abs().max(1e-3),
+            "step {i}: {a} vs {b}"
+        );
+    }
+}
+
+#[test]
+fn seg_net_trains_to_the_same_loss_with_either_kernels() {
+    let mut rng = Rng::new(4);
+    let x = randn(&mut rng, &[4, 3, 128, 128], 1.0);
+    let ids: Vec<u8> = (0..4 * 128 * 128).map(|_| rng.below(8) as u8).collect();
+    let t = Tensor::from_vec(ids, (4, 128, 128), &Device::Cpu).unwrap();
+    let run = |kernels| {
+        let cfg = SegNetConfig {
+            kernels,
+            ..Default::default()
+        };
+        let loss = |n: &SegNet| pixel_cross_entropy(&n.forward(&x).unwrap(), &t, None).unwrap();
+        train_losses(6, |vb| SegNet::new(&cfg, vb), loss)
+    };
+    let (fused, stock) = (run(Kernels::Fused), run(Kernels::Candle));
+    assert!(fused[5] < fused[0], "fused did not learn: {fused:?}");
+    for (i, (a, b)) in fused.iter().zip(&stock).enumerate() {
+        assert!((a - b).abs() <= 1e-4 * b.abs(), "step {i}: {a} vs {b}");
+    }
+}
