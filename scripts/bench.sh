@@ -4,6 +4,7 @@
 #
 #   scripts/bench.sh                      # batches 8,32,128; threads 1,2; 3 s per cell
 #   BATCH=8 THREADS=1 SECONDS_PER_CELL=1 scripts/bench.sh
+#   KERNELS=fused VENV=/path/to/venv scripts/bench.sh   # our kernels only; another torch venv
 #
 # Creates .venv-bench/ once (pip install torch safetensors numpy: PyPI's torch
 # brings its CUDA libraries, ~5 GB), builds the bench binary (release), checks
@@ -18,7 +19,13 @@ SECONDS_PER_CELL=${SECONDS_PER_CELL:-3}
 WARMUP=${WARMUP:-1}
 OUT_DIR=${OUT_DIR:-docs/bench}
 STAMP=${STAMP:-$(date +%Y-%m-%d)}
-VENV=.venv-bench
+KERNELS=${KERNELS:-fused,candle}
+VENV=${VENV:-.venv-bench}
+# glibc returns freed heap memory to the OS above 128 KiB by default, so every
+# training step page-faults its large tensors in afresh (~10-18% of a candle
+# step). Both frameworks run with the same allocator settings; override with
+# GLIBC_TUNABLES= to measure the default.
+export GLIBC_TUNABLES=${GLIBC_TUNABLES-glibc.malloc.trim_threshold=1073741824:glibc.malloc.mmap_threshold=33554432}
 PY=$VENV/bin/python
 
 if ! "$PY" -c 'import torch, safetensors, numpy' 2>/dev/null; then
@@ -40,6 +47,7 @@ echo "bench.sh: parity check (strict load, outputs to 1e-4)" >&2
 # Candle and torch run back to back for each (threads, stage), one fresh process
 # each, so that both see about the same machine load.
 common=(--batch "$BATCH" --seconds "$SECONDS_PER_CELL" --warmup "$WARMUP")
+# Only the candle side has a kernel choice.
 load_before=$(cut -d' ' -f1-3 /proc/loadavg)
 candle_files=() torch_files=() loads=""
 for n in ${THREADS//,/ }; do
@@ -48,7 +56,7 @@ for n in ${THREADS//,/ }; do
         loads+="$stage/$n:$l1 "
         echo "bench.sh: $stage, $n thread(s), load average $l1" >&2
         c="$work/candle-$n-$stage.json" t="$work/torch-$n-$stage.json"
-        "$BENCH" "${common[@]}" --threads "$n" --stages "$stage" --json "$c" >/dev/null
+        "$BENCH" "${common[@]}" --kernels "$KERNELS" --threads "$n" --stages "$stage" --json "$c" >/dev/null
         "$PY" scripts/bench/torch_bench.py "${common[@]}" --threads "$n" --stages "$stage" --json "$t"
         candle_files+=("$c") torch_files+=("$t")
     done
@@ -61,7 +69,8 @@ cores=$(lscpu | sed -n 's/^CPU(s):[[:space:]]*//p')
 tpc=$(lscpu | sed -n 's/^Thread(s) per core:[[:space:]]*//p')
 "$PY" scripts/bench/combine.py --candle "${candle_files[@]}" --torch "${torch_files[@]}" \
     --md "$OUT_DIR/$STAMP.md" --json "$OUT_DIR/$STAMP.json" \
-    --command "BATCH=$BATCH THREADS=$THREADS SECONDS_PER_CELL=$SECONDS_PER_CELL WARMUP=$WARMUP scripts/bench.sh" \
+    --command "BATCH=$BATCH THREADS=$THREADS SECONDS_PER_CELL=$SECONDS_PER_CELL WARMUP=$WARMUP KERNELS=$KERNELS scripts/bench.sh" \
+    --note "GLIBC_TUNABLES=$GLIBC_TUNABLES (both frameworks)" \
     --note "lscpu: $cpu, CPU(s) $cores, threads per core $tpc" \
     --note "load average (1/5/15 min) before: $load_before, after: $load_after" \
     --note "1-min load average as each stage/threads pair started: ${loads% }"

@@ -13,7 +13,10 @@ import json
 import sys
 
 
-def index(runs):
+def index(runs, kernels=None):
+    """Cells and latencies of the runs with these candle kernels (None: all,
+    for torch; candle runs from before the kernel choice count as "candle")."""
+    runs = [r for r in runs if kernels is None or r.get("kernels", "candle") == kernels]
     cells = {(c["stage"], c["batch"], c["threads"]): c for r in runs for c in r["cells"]}
     lat = {r["threads"]: r["latency"] for r in runs if r.get("latency")}
     return cells, lat
@@ -36,41 +39,64 @@ def main():
     p.add_argument("--note", action="append", default=[])
     a = p.parse_args()
     candle, torch = load(a.candle), load(a.torch)
-    cc, cl = index(candle["runs"])
+    fc, fl = index(candle["runs"], "fused")
+    sc, sl = index(candle["runs"], "candle")
     tc, tl = index(torch["runs"])
     order = {"depth": 0, "seg": 1, "fusion": 2}
-    keys = sorted(set(cc) & set(tc), key=lambda k: (order.get(k[0], 9), k[1], k[2]))
+    keys = sorted((set(fc) | set(sc)) & set(tc), key=lambda k: (order.get(k[0], 9), k[1], k[2]))
+    nan = float("nan")
+    sps = lambda d, k: d[k]["samples_per_s"] if k in d else nan
     rows = []
     for k in keys:
-        c, t = cc[k]["samples_per_s"], tc[k]["samples_per_s"]
-        rows.append(dict(stage=k[0], batch=k[1], threads=k[2], candle_samples_per_s=c,
-                         torch_samples_per_s=t, ratio=c / t))
+        f, c, t = sps(fc, k), sps(sc, k), tc[k]["samples_per_s"]
+        rows.append(dict(stage=k[0], batch=k[1], threads=k[2], fused_samples_per_s=f,
+                         candle_samples_per_s=c, torch_samples_per_s=t, ratio=f / t, stock_ratio=c / t))
     lat_rows = []
-    for n in sorted(set(cl) & set(tl)):
-        lat_rows.append(dict(threads=n, candle_median_ms=cl[n]["median_ms"], candle_p90_ms=cl[n]["p90_ms"],
+    for n in sorted((set(fl) | set(sl)) & set(tl)):
+        med = lambda d: d[n]["median_ms"] if n in d else nan
+        p90 = lambda d: d[n]["p90_ms"] if n in d else nan
+        lat_rows.append(dict(threads=n, fused_median_ms=med(fl), fused_p90_ms=p90(fl),
+                             candle_median_ms=med(sl), candle_p90_ms=p90(sl),
                              torch_median_ms=tl[n]["median_ms"], torch_p90_ms=tl[n]["p90_ms"],
-                             ratio=tl[n]["median_ms"] / cl[n]["median_ms"]))
+                             ratio=tl[n]["median_ms"] / med(fl)))
     versions = sorted({r["version"] for r in candle["runs"] + torch["runs"]})
     m = candle["machine"]
     lines = [f"machine: {m['cpu']} ({m['logical_cpus']} logical CPUs); {', '.join(versions)}"]
     lines += [f"note: {n}" for n in a.note]
     lines.append("")
-    lines.append("training samples/s (forward + loss + backward + AdamW step); ratio = candle / torch")
+    lines.append("training samples/s (forward + loss + backward + AdamW step). fused = candle with this "
+                 "project's conv kernels (the default), stock = candle's own ops; ratio = fused / torch, "
+                 "stock ratio = stock / torch")
     lines.append("")
-    hdr = f"| {'stage':<6} | {'batch':>5} | {'threads':>7} | {'candle samples/s':>16} | {'torch samples/s':>15} | {'ratio':>6} |"
-    lines += [hdr, "|" + "|".join("-" * (len(c) + 0) for c in hdr.split("|")[1:-1]) + "|"]
-    for r in rows:
-        lines.append(f"| {r['stage']:<6} | {r['batch']:>5} | {r['threads']:>7} | {r['candle_samples_per_s']:>16.1f} "
-                     f"| {r['torch_samples_per_s']:>15.1f} | {r['ratio']:>6.3f} |")
+    cols = [("stage", 6, "s"), ("batch", 5, "d"), ("threads", 7, "d"), ("fused", 10, ".1f"),
+            ("stock", 10, ".1f"), ("torch", 10, ".1f"), ("ratio", 6, ".3f"), ("stock ratio", 11, ".3f")]
+    keys_r = ["stage", "batch", "threads", "fused_samples_per_s", "candle_samples_per_s",
+              "torch_samples_per_s", "ratio", "stock_ratio"]
+    def table(cols, keys_r, rows):
+        out = ["| " + " | ".join(f"{n:<{w}}" if f == "s" else f"{n:>{w}}" for n, w, f in cols) + " |",
+               "|" + "|".join("-" * (w + 2) for _, w, _ in cols) + "|"]
+        for r in rows:
+            out.append("| " + " | ".join(f"{r[k]:<{w}{f}}" if f == "s" else f"{r[k]:>{w}{f}}"
+                                         for (_, w, f), k in zip(cols, keys_r)) + " |")
+        return out
+    lines += table(cols, keys_r, rows)
+    # One paper-scale epoch (8000 samples) of training compute, from the samples/s above.
+    ep = [dict(stage=r["stage"], batch=r["batch"], threads=r["threads"],
+               fused=8000 / r["fused_samples_per_s"], stock=8000 / r["candle_samples_per_s"],
+               torch=8000 / r["torch_samples_per_s"]) for r in rows]
+    lines += ["", "one paper-scale epoch (8000 samples), seconds of training compute = 8000 / samples/s "
+              "(excludes data loading: decoding is measured by the data cache work, not here)", ""]
+    lines += table([("stage", 6, "s"), ("batch", 5, "d"), ("threads", 7, "d"), ("fused s", 10, ".1f"),
+                    ("stock s", 10, ".1f"), ("torch s", 10, ".1f")],
+                   ["stage", "batch", "threads", "fused", "stock", "torch"], ep)
     if lat_rows:
         lines += ["", "batch-1 fusion inference latency (seg encoder + depth perception + head), ms;"
-                  " ratio = torch median / candle median (> 1: candle faster)", ""]
-        hdr = (f"| {'threads':>7} | {'candle median':>13} | {'candle p90':>10} | {'torch median':>12} "
-               f"| {'torch p90':>9} | {'ratio':>6} |")
-        lines += [hdr, "|" + "|".join("-" * len(c) for c in hdr.split("|")[1:-1]) + "|"]
-        for r in lat_rows:
-            lines.append(f"| {r['threads']:>7} | {r['candle_median_ms']:>13.3f} | {r['candle_p90_ms']:>10.3f} "
-                         f"| {r['torch_median_ms']:>12.3f} | {r['torch_p90_ms']:>9.3f} | {r['ratio']:>6.3f} |")
+                  " ratio = torch median / fused median (> 1: candle faster)", ""]
+        lines += table([("threads", 7, "d"), ("fused median", 12, ".3f"), ("fused p90", 9, ".3f"),
+                        ("stock median", 12, ".3f"), ("stock p90", 9, ".3f"), ("torch median", 12, ".3f"),
+                        ("torch p90", 9, ".3f"), ("ratio", 6, ".3f")],
+                       ["threads", "fused_median_ms", "fused_p90_ms", "candle_median_ms", "candle_p90_ms",
+                        "torch_median_ms", "torch_p90_ms", "ratio"], lat_rows)
     table = "\n".join(lines)
     print(table)
     if a.md:
@@ -79,7 +105,7 @@ def main():
     if a.json:
         with open(a.json, "w") as f:
             json.dump(dict(command=a.command, notes=a.note, machine=m, versions=versions, training=rows,
-                           latency=lat_rows, candle=candle, torch=torch), f, indent=2)
+                           epoch_8000=ep, latency=lat_rows, candle=candle, torch=torch), f, indent=2)
             f.write("\n")
 
 

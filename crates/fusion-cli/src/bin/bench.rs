@@ -7,6 +7,7 @@ use std::process::ExitCode;
 use anyhow::{Context, Result};
 use clap::Parser;
 use fusion_core::bench::{self, BenchOptions, Stage};
+use fusion_core::ops::Kernels;
 
 /// Measures training samples/s and batch-1 fusion latency on synthetic data,
 /// one worker process per thread count.
@@ -37,6 +38,9 @@ struct Args {
     /// Seed of the weights and the synthetic data.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Convolution kernels, comma-separated: fused (ours), candle (stock).
+    #[arg(long, default_value = "fused,candle")]
+    kernels: String,
     /// Write the results as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -54,6 +58,15 @@ fn options(a: &Args) -> Result<BenchOptions> {
         .split(',')
         .map(|s| Stage::parse(s.trim()).with_context(|| format!("--stages: unknown stage `{s}`")))
         .collect::<Result<Vec<_>>>()?;
+    let kernels = a
+        .kernels
+        .split(',')
+        .map(|s| match s.trim() {
+            "fused" => Ok(Kernels::Fused),
+            "candle" => Ok(Kernels::Candle),
+            other => anyhow::bail!("--kernels: unknown `{other}` (fused, candle)"),
+        })
+        .collect::<Result<Vec<_>>>()?;
     Ok(BenchOptions {
         batches: bench::parse_list("batch", &a.batch)?,
         threads: bench::parse_list("threads", &a.threads)?,
@@ -63,6 +76,7 @@ fn options(a: &Args) -> Result<BenchOptions> {
         latency_runs: a.latency_runs,
         stages,
         seed: a.seed,
+        kernels,
     })
 }
 

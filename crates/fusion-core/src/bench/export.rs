@@ -21,7 +21,7 @@ use crate::train::save_weights;
 /// Writes the export files into `dir` (created if missing).
 pub fn export(dir: &Path, seed: u64) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
-    let m = FusionModels::new(seed)?;
+    let m = FusionModels::new(seed, crate::ops::Kernels::Fused)?;
     let [vm_s, vm_d, vm_h] = &m.vms;
     for (name, vm, stage) in [
         ("seg.safetensors", vm_s, "seg"),

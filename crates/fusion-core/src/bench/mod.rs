@@ -32,6 +32,8 @@ use std::process::Command;
 
 use serde::{Deserialize, Serialize};
 
+use crate::ops::Kernels;
+
 pub use report::{BenchReport, CellResult, LatencyResult, Machine, ThreadRun};
 pub use timing::{measure, Timing};
 pub use workloads::Stage;
@@ -91,6 +93,13 @@ pub struct BenchOptions {
     pub stages: Vec<Stage>,
     /// Seed of the weights and the synthetic data.
     pub seed: u64,
+    /// Convolution kernels to measure, one worker process each.
+    #[serde(default = "default_kernels")]
+    pub kernels: Vec<Kernels>,
+}
+
+fn default_kernels() -> Vec<Kernels> {
+    vec![Kernels::Fused, Kernels::Candle]
 }
 
 impl Default for BenchOptions {
@@ -104,6 +113,7 @@ impl Default for BenchOptions {
             latency_runs: 50,
             stages: Stage::ALL.to_vec(),
             seed: 0,
+            kernels: default_kernels(),
         }
     }
 }
@@ -128,6 +138,9 @@ impl BenchOptions {
         if !(self.warmup.is_finite() && self.warmup >= 0.0) {
             return bad("warmup", "must be a non-negative number");
         }
+        if self.kernels.is_empty() {
+            return bad("kernels", "give fused, candle or both");
+        }
         if self.min_steps == 0 || self.latency_runs == 0 {
             return bad("min-steps", "min-steps and latency-runs must be positive");
         }
@@ -141,6 +154,9 @@ impl BenchOptions {
 pub struct WorkerSpec {
     pub options: BenchOptions,
     pub threads: usize,
+    /// The convolution kernels this worker measures.
+    #[serde(default)]
+    pub kernels: Kernels,
     /// Where the worker writes its [`ThreadRun`] as JSON.
     pub out: PathBuf,
 }
@@ -167,7 +183,7 @@ pub fn run_worker(spec: &WorkerSpec) -> Result<()> {
             msg: format!("candle sees {got} threads (RAYON_NUM_THREADS not applied)"),
         });
     }
-    let run = workloads::run_all(&spec.options, spec.threads)?;
+    let run = workloads::run_all(&spec.options, spec.threads, spec.kernels)?;
     let text = serde_json::to_string_pretty(&run).map_err(|source| BenchError::Json {
         path: spec.out.clone(),
         source,
@@ -181,18 +197,23 @@ pub fn run(options: &BenchOptions) -> Result<BenchReport> {
     let exe = std::env::current_exe().map_err(io_err(Path::new("current_exe")))?;
     let dir = tempfile_dir()?;
     let mut runs = Vec::new();
-    for &threads in &options.threads {
-        let out = dir.join(format!("threads-{threads}.json"));
+    let cells = options
+        .threads
+        .iter()
+        .flat_map(|&t| options.kernels.iter().map(move |&k| (t, k)));
+    for (threads, kernels) in cells {
+        let out = dir.join(format!("threads-{threads}-{kernels:?}.json"));
         let spec = WorkerSpec {
             options: options.clone(),
             threads,
+            kernels,
             out: out.clone(),
         };
         let spec_json = serde_json::to_string(&spec).map_err(|source| BenchError::Json {
             path: out.clone(),
             source,
         })?;
-        eprintln!("bench: candle worker, {threads} thread(s)");
+        eprintln!("bench: candle worker, {threads} thread(s), {kernels:?} kernels");
         let status = Command::new(&exe)
             .env(WORKER_ENV, spec_json)
             .env("RAYON_NUM_THREADS", threads.to_string())
@@ -261,10 +282,12 @@ mod tests {
         let spec = WorkerSpec {
             options: BenchOptions::default(),
             threads: 2,
+            kernels: Kernels::Candle,
             out: "x.json".into(),
         };
         let back: WorkerSpec =
             serde_json::from_str(&serde_json::to_string(&spec).unwrap()).unwrap();
         assert_eq!(back.options, spec.options);
+        assert_eq!(back.kernels, Kernels::Candle);
     }
 }

@@ -71,6 +71,9 @@ pub struct ThreadRun {
     pub threads: usize,
     /// Thread count the framework reports using.
     pub reported_threads: usize,
+    /// candle's convolution kernels (absent for torch).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kernels: Option<crate::ops::Kernels>,
     pub cells: Vec<CellResult>,
     pub latency: Option<LatencyResult>,
 }
@@ -133,16 +136,17 @@ impl BenchReport {
         );
         let _ = writeln!(
             s,
-            "{:<8} {:>6} {:>8} {:>12} {:>12} {:>10}",
-            "stage", "batch", "threads", "samples/s", "step ms", "steps"
+            "{:<8} {:>8} {:>6} {:>8} {:>12} {:>12} {:>10}",
+            "stage", "kernels", "batch", "threads", "samples/s", "step ms", "steps"
         );
         for stage in Stage::TRAIN {
             for run in &self.runs {
                 for c in run.cells.iter().filter(|c| c.stage == stage) {
                     let _ = writeln!(
                         s,
-                        "{:<8} {:>6} {:>8} {:>12.1} {:>12.2} {:>10}",
+                        "{:<8} {:>8} {:>6} {:>8} {:>12.1} {:>12.2} {:>10}",
                         stage.name(),
+                        kernels_name(run),
                         c.batch,
                         c.threads,
                         c.samples_per_s,
@@ -155,23 +159,31 @@ impl BenchReport {
         let lat: Vec<_> = self
             .runs
             .iter()
-            .filter_map(|r| r.latency.as_ref())
+            .filter_map(|r| r.latency.as_ref().map(|l| (kernels_name(r), l)))
             .collect();
         if !lat.is_empty() {
             let _ = writeln!(s);
             let _ = writeln!(
                 s,
-                "{:<14} {:>8} {:>12} {:>12} {:>8}",
-                "fusion-infer", "threads", "median ms", "p90 ms", "runs"
+                "{:<14} {:>8} {:>8} {:>12} {:>12} {:>8}",
+                "fusion-infer", "kernels", "threads", "median ms", "p90 ms", "runs"
             );
-            for l in lat {
+            for (k, l) in lat {
                 let _ = writeln!(
                     s,
-                    "{:<14} {:>8} {:>12.3} {:>12.3} {:>8}",
-                    "batch 1", l.threads, l.median_ms, l.p90_ms, l.runs
+                    "{:<14} {:>8} {:>8} {:>12.3} {:>12.3} {:>8}",
+                    "batch 1", k, l.threads, l.median_ms, l.p90_ms, l.runs
                 );
             }
         }
         s
+    }
+}
+
+fn kernels_name(run: &ThreadRun) -> &'static str {
+    match run.kernels {
+        Some(crate::ops::Kernels::Fused) => "fused",
+        Some(crate::ops::Kernels::Candle) => "candle",
+        None => "-",
     }
 }

@@ -12,6 +12,7 @@ use super::{BenchOptions, Result};
 use crate::models::{
     init_pytorch_default, DepthNet, DepthNetConfig, FusionConfig, FusionHead, SegNet, SegNetConfig,
 };
+use crate::ops::Kernels;
 use crate::train::{huber, pixel_cross_entropy, AdamW, AdamWConfig};
 
 /// One measurement kind.
@@ -83,9 +84,17 @@ pub fn class_ids(rng: &mut Rng, b: usize) -> Result<Tensor> {
     Ok(Tensor::from_vec(v, (b, SIDE, SIDE), &Device::Cpu)?)
 }
 
-fn seg_config() -> SegNetConfig {
+fn seg_config(kernels: Kernels) -> SegNetConfig {
     SegNetConfig {
         n_classes: N_CLASSES,
+        kernels,
+        ..Default::default()
+    }
+}
+
+fn depth_config(kernels: Kernels) -> DepthNetConfig {
+    DepthNetConfig {
+        kernels,
         ..Default::default()
     }
 }
@@ -94,12 +103,12 @@ fn seg_config() -> SegNetConfig {
 pub type StepFn = Box<dyn FnMut() -> Result<f32>>;
 
 /// The training step of `stage` on one fixed synthetic batch of size `b`.
-pub fn train_step(stage: Stage, b: usize, seed: u64) -> Result<StepFn> {
+pub fn train_step(stage: Stage, b: usize, seed: u64, kernels: Kernels) -> Result<StepFn> {
     let mut rng = Rng::derive(seed, 1000 + b as u64);
     let opt_cfg = AdamWConfig::default();
     Ok(match stage {
         Stage::Depth => {
-            let (vm, net) = build(seed, |vb| DepthNet::new(&DepthNetConfig::default(), vb))?;
+            let (vm, net) = build(seed, |vb| DepthNet::new(&depth_config(kernels), vb))?;
             let x = uniform(&mut rng, &[b, 1, SIDE, SIDE], 0.0, 1.0)?;
             let y = uniform(&mut rng, &[b, 1], -1.0, 1.0)?;
             let mut opt = AdamW::from_varmap(&vm, opt_cfg)?;
@@ -110,7 +119,7 @@ pub fn train_step(stage: Stage, b: usize, seed: u64) -> Result<StepFn> {
             })
         }
         Stage::Seg => {
-            let (vm, net) = build(seed, |vb| SegNet::new(&seg_config(), vb))?;
+            let (vm, net) = build(seed, |vb| SegNet::new(&seg_config(kernels), vb))?;
             let x = uniform(&mut rng, &[b, 3, SIDE, SIDE], 0.0, 1.0)?;
             let t = class_ids(&mut rng, b)?;
             let mut opt = AdamW::from_varmap(&vm, opt_cfg)?;
@@ -142,7 +151,9 @@ pub fn train_step(stage: Stage, b: usize, seed: u64) -> Result<StepFn> {
     })
 }
 
-/// The three networks of the fusion step.
+/// The three networks of the fusion step. The seg net and depth net are
+/// detached copies (inference records no autograd graph for them); the head's
+/// weights stay variables (a graph of a few nodes).
 pub struct FusionModels {
     pub seg: SegNet,
     pub depth: DepthNet,
@@ -151,9 +162,10 @@ pub struct FusionModels {
 }
 
 impl FusionModels {
-    pub fn new(seed: u64) -> Result<Self> {
-        let (vm_s, seg) = build(seed, |vb| SegNet::new(&seg_config(), vb))?;
-        let (vm_d, depth) = build(seed + 1, |vb| DepthNet::new(&DepthNetConfig::default(), vb))?;
+    pub fn new(seed: u64, kernels: Kernels) -> Result<Self> {
+        let (vm_s, seg) = build(seed, |vb| SegNet::new(&seg_config(kernels), vb))?;
+        let (vm_d, depth) = build(seed + 1, |vb| DepthNet::new(&depth_config(kernels), vb))?;
+        let (seg, depth) = (seg.detached(), depth.detached());
         let (vm_h, head) = build(seed + 2, |vb| FusionHead::new(&FusionConfig::default(), vb))?;
         Ok(Self {
             seg,
@@ -172,20 +184,20 @@ impl FusionModels {
 }
 
 /// Every measurement of `options` in this process, which runs `threads` threads.
-pub fn run_all(options: &BenchOptions, threads: usize) -> Result<ThreadRun> {
+pub fn run_all(options: &BenchOptions, threads: usize, kernels: Kernels) -> Result<ThreadRun> {
     let mut cells = Vec::new();
     for &stage in &options.stages {
         if stage == Stage::FusionInfer {
             continue;
         }
         for &b in &options.batches {
-            let mut step = train_step(stage, b, options.seed)?;
+            let mut step = train_step(stage, b, options.seed, kernels)?;
             let t = measure(options.warmup, options.seconds, options.min_steps, || {
                 step().map(|_| ())
             })?;
             let cell = CellResult::from_timing(stage, b, threads, &t);
             eprintln!(
-                "  {:<8} batch {:>4}  threads {threads}  {:>9.1} samples/s  ({} steps)",
+                "  {:<8} {kernels:?} batch {:>4}  threads {threads}  {:>9.1} samples/s  ({} steps)",
                 stage.name(),
                 b,
                 cell.samples_per_s,
@@ -195,7 +207,7 @@ pub fn run_all(options: &BenchOptions, threads: usize) -> Result<ThreadRun> {
         }
     }
     let latency = if options.stages.contains(&Stage::FusionInfer) {
-        let models = FusionModels::new(options.seed)?;
+        let models = FusionModels::new(options.seed, kernels)?;
         let mut rng = Rng::derive(options.seed, 7);
         let rgb = uniform(&mut rng, &[1, 3, SIDE, SIDE], 0.0, 1.0)?;
         let depth = uniform(&mut rng, &[1, 1, SIDE, SIDE], 0.0, 1.0)?;
@@ -213,7 +225,7 @@ pub fn run_all(options: &BenchOptions, threads: usize) -> Result<ThreadRun> {
         )?;
         let l = LatencyResult::from_timing(threads, &t);
         eprintln!(
-            "  fusion-infer batch    1  threads {threads}  median {:.3} ms  p90 {:.3} ms  ({} runs)",
+            "  fusion-infer {kernels:?} batch    1  threads {threads}  median {:.3} ms  p90 {:.3} ms  ({} runs)",
             l.median_ms, l.p90_ms, l.runs
         );
         Some(l)
@@ -225,6 +237,7 @@ pub fn run_all(options: &BenchOptions, threads: usize) -> Result<ThreadRun> {
         version: "candle 0.11.1".into(),
         threads,
         reported_threads: candle_core::utils::get_num_threads(),
+        kernels: Some(kernels),
         cells,
         latency,
     })

@@ -28,20 +28,21 @@ pub fn tensor_f32(t: &Tensor, op: &str, what: &str) -> Result<Vec<f32>> {
 }
 
 thread_local! {
-    /// One growable buffer per thread, reused across calls (rayon's workers live
-    /// as long as the process, so after the first step nothing is allocated).
-    static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+    /// A stack of growable buffers per thread, reused across calls (rayon's
+    /// workers live as long as the process, so after the first step nothing
+    /// is allocated). Nested calls take the next buffer down the stack.
+    static SCRATCH: RefCell<Vec<Vec<f32>>> = const { RefCell::new(Vec::new()) };
 }
 
-/// Runs `f` on this thread's scratch buffer cut into pieces of the given
-/// lengths. Their contents on entry are unspecified (old values). Re-entrant:
-/// a nested call gets a fresh buffer.
+/// Runs `f` on one of this thread's scratch buffers cut into pieces of the
+/// given lengths. Their contents on entry are unspecified (old values).
+/// Re-entrant: a nested call gets another buffer.
 pub fn with_scratch<R, const N: usize>(
     lens: [usize; N],
     f: impl FnOnce([&mut [f32]; N]) -> R,
 ) -> R {
     let total: usize = lens.iter().sum();
-    let mut buf = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
+    let mut buf = SCRATCH.with(|s| s.borrow_mut().pop()).unwrap_or_default();
     if buf.len() < total {
         buf.resize(total, 0.0);
     }
@@ -54,12 +55,7 @@ pub fn with_scratch<R, const N: usize>(
         });
         f(parts)
     };
-    SCRATCH.with(|s| {
-        let mut s = s.borrow_mut();
-        if s.len() < buf.len() {
-            *s = buf;
-        }
-    });
+    SCRATCH.with(|s| s.borrow_mut().push(buf));
     r
 }
 

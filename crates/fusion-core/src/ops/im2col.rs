@@ -8,6 +8,8 @@
 //! [`Geometry::col2im`] is its adjoint: it adds every column entry back onto the
 //! input position it came from.
 
+use super::cpu::with_scratch;
+
 /// Shape of one sample's convolution (the "input" side is the side the kernel
 /// slides over: the conv's input, or a transposed conv's output).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -56,51 +58,44 @@ impl Geometry {
         self.c * self.h * self.w
     }
 
-    /// Range of output indices `o` whose input index `o * s + kk - p` lies in
-    /// `0..len`.
-    fn valid(&self, kk: usize, len: usize, out: usize) -> (usize, usize) {
-        // o * s + kk >= p  <=>  o >= ceil((p - kk) / s)
-        let lo = if self.p > kk {
-            (self.p - kk).div_ceil(self.s)
-        } else {
-            0
-        };
-        // o * s + kk - p <= len - 1  <=>  o <= (len - 1 + p - kk) / s
-        let hi = if len + self.p > kk {
-            ((len - 1 + self.p - kk) / self.s + 1).min(out)
-        } else {
-            0
-        };
-        (lo.min(hi), hi)
+    /// Side of a stride phase plane: `ceil(len / s)`.
+    fn phase_len(&self, len: usize) -> usize {
+        len.div_ceil(self.s)
     }
 
-    /// Fills `col` (`rows() x cols()`) from one sample `x` (`c x h x w`).
-    pub fn im2col(&self, x: &[f32], col: &mut [f32]) {
-        let (k, s, p, wo, n) = (self.k, self.s, self.p, self.wo, self.cols());
-        let x = &x[..self.input_len()];
-        let col = &mut col[..self.rows() * n];
-        for (r, row) in col.chunks_exact_mut(n).enumerate() {
-            let (ci, ky, kx) = (r / (k * k), (r / k) % k, r % k);
-            let plane = &x[ci * self.h * self.w..(ci + 1) * self.h * self.w];
-            let (ox0, ox1) = self.valid(kx, self.w, wo);
-            let (oy0, oy1) = self.valid(ky, self.h, self.ho);
-            for (oy, seg) in row.chunks_exact_mut(wo).enumerate() {
-                if oy < oy0 || oy >= oy1 {
-                    seg.fill(0.0);
-                    continue;
-                }
-                let iy = oy * s + ky - p;
-                let src = &plane[iy * self.w..(iy + 1) * self.w];
-                seg[..ox0].fill(0.0);
-                seg[ox1..].fill(0.0);
-                if ox0 == ox1 {
-                    continue;
-                }
-                let ix0 = ox0 * s + kx - p;
-                if s == 1 {
-                    seg[ox0..ox1].copy_from_slice(&src[ix0..ix0 + (ox1 - ox0)]);
-                } else {
-                    for (d, v) in seg[ox0..ox1].iter_mut().zip(src[ix0..].iter().step_by(s)) {
+    /// Elements of the phase-split copy of one sample: `c * s * s` planes of
+    /// `ceil(h / s) x ceil(w / s)`.
+    pub fn phase_buffer_len(&self) -> usize {
+        self.c * self.s * self.s * self.phase_len(self.h) * self.phase_len(self.w)
+    }
+
+    /// For kernel offset `kk` along a side of `len` inputs and `out` outputs:
+    /// the stride phase `q` of the inputs it reads, the shift `d` (input
+    /// `o * s + kk - p = s * (o + d) + q`), and the range of outputs `o` whose
+    /// input lies inside, i.e. `0 <= o + d < ceil((len - q) / s)`.
+    fn tap(&self, kk: usize, len: usize, out: usize) -> (usize, isize, usize, usize) {
+        let t = kk as isize - self.p as isize;
+        let s = self.s as isize;
+        let (q, d) = (t.rem_euclid(s), t.div_euclid(s));
+        let n_q = (len as isize - q + s - 1).div_euclid(s).max(0); // inputs in phase q
+        let lo = (-d).clamp(0, out as isize);
+        let hi = (n_q - d).clamp(lo, out as isize);
+        (q as usize, d, lo as usize, hi as usize)
+    }
+
+    /// Splits one sample into its stride phases: plane `(ci, qy, qx)` holds
+    /// `x[ci, s * i + qy, s * j + qx]` at `(i, j)`.
+    fn split_phases(&self, x: &[f32], ph: &mut [f32]) {
+        let (s, w) = (self.s, self.w);
+        let (hq, wq) = (self.phase_len(self.h), self.phase_len(w));
+        for ci in 0..self.c {
+            for iy in 0..self.h {
+                let src = &x[(ci * self.h + iy) * w..][..w];
+                let (qy, i) = (iy % s, iy / s);
+                for qx in 0..s {
+                    let plane = ((ci * s + qy) * s + qx) * hq * wq;
+                    let dst = &mut ph[plane + i * wq..][..wq];
+                    for (d, v) in dst.iter_mut().zip(src.iter().skip(qx).step_by(s)) {
                         *d = *v;
                     }
                 }
@@ -108,34 +103,97 @@ impl Geometry {
         }
     }
 
+    /// Adds the stride phases back onto one sample (the adjoint of
+    /// [`Self::split_phases`]).
+    fn merge_phases(&self, ph: &[f32], x: &mut [f32]) {
+        let (s, w) = (self.s, self.w);
+        let (hq, wq) = (self.phase_len(self.h), self.phase_len(w));
+        for ci in 0..self.c {
+            for iy in 0..self.h {
+                let dst = &mut x[(ci * self.h + iy) * w..][..w];
+                let (qy, i) = (iy % s, iy / s);
+                for qx in 0..s {
+                    let plane = ((ci * s + qy) * s + qx) * hq * wq;
+                    let src = &ph[plane + i * wq..][..wq];
+                    for (d, v) in dst.iter_mut().skip(qx).step_by(s).zip(src) {
+                        *d += *v;
+                    }
+                }
+            }
+        }
+    }
+
+    /// Fills `col` (`rows() x cols()`) from one sample `x` (`c x h x w`).
+    ///
+    /// The sample is first split into its `s x s` stride phases, so that every
+    /// row segment of `col` is one contiguous copy (no strided gather).
+    pub fn im2col(&self, x: &[f32], col: &mut [f32]) {
+        let x = &x[..self.input_len()];
+        if self.s == 1 {
+            self.im2col_phased(x, col);
+        } else {
+            with_scratch([self.phase_buffer_len()], |[ph]| {
+                self.split_phases(x, ph);
+                self.im2col_phased(ph, col);
+            });
+        }
+    }
+
+    fn im2col_phased(&self, ph: &[f32], col: &mut [f32]) {
+        let (k, s, wo, n) = (self.k, self.s, self.wo, self.cols());
+        let (hq, wq) = (self.phase_len(self.h), self.phase_len(self.w));
+        let col = &mut col[..self.rows() * n];
+        for (r, row) in col.chunks_exact_mut(n).enumerate() {
+            let (ci, ky, kx) = (r / (k * k), (r / k) % k, r % k);
+            let (qy, dy, oy0, oy1) = self.tap(ky, self.h, self.ho);
+            let (qx, dx, ox0, ox1) = self.tap(kx, self.w, wo);
+            let plane = &ph[((ci * s + qy) * s + qx) * hq * wq..][..hq * wq];
+            for (oy, seg) in row.chunks_exact_mut(wo).enumerate() {
+                if oy < oy0 || oy >= oy1 || ox0 == ox1 {
+                    seg.fill(0.0);
+                    continue;
+                }
+                seg[..ox0].fill(0.0);
+                seg[ox1..].fill(0.0);
+                let start = ((oy as isize + dy) as usize) * wq + (ox0 as isize + dx) as usize;
+                seg[ox0..ox1].copy_from_slice(&plane[start..start + (ox1 - ox0)]);
+            }
+        }
+    }
+
     /// Adds every entry of `col` (`rows() x cols()`) onto its position in one
-    /// sample `x` (`c x h x w`); padding entries are dropped.
+    /// sample `x` (`c x h x w`); padding entries are dropped. Accumulates into
+    /// stride phases first, as [`Self::im2col`].
     pub fn col2im(&self, col: &[f32], x: &mut [f32]) {
-        let (k, s, p, wo, n) = (self.k, self.s, self.p, self.wo, self.cols());
         let x = &mut x[..self.input_len()];
+        if self.s == 1 {
+            self.col2im_phased(col, x);
+        } else {
+            with_scratch([self.phase_buffer_len()], |[ph]| {
+                ph.fill(0.0);
+                self.col2im_phased(col, ph);
+                self.merge_phases(ph, x);
+            });
+        }
+    }
+
+    fn col2im_phased(&self, col: &[f32], ph: &mut [f32]) {
+        let (k, s, wo, n) = (self.k, self.s, self.wo, self.cols());
+        let (hq, wq) = (self.phase_len(self.h), self.phase_len(self.w));
         let col = &col[..self.rows() * n];
-        let plane_len = self.h * self.w;
         for (r, row) in col.chunks_exact(n).enumerate() {
             let (ci, ky, kx) = (r / (k * k), (r / k) % k, r % k);
-            let plane = &mut x[ci * plane_len..(ci + 1) * plane_len];
-            let (ox0, ox1) = self.valid(kx, self.w, wo);
+            let (qy, dy, oy0, oy1) = self.tap(ky, self.h, self.ho);
+            let (qx, dx, ox0, ox1) = self.tap(kx, self.w, wo);
             if ox0 == ox1 {
                 continue;
             }
-            let (oy0, oy1) = self.valid(ky, self.h, self.ho);
+            let plane = &mut ph[((ci * s + qy) * s + qx) * hq * wq..][..hq * wq];
             for oy in oy0..oy1 {
-                let seg = &row[oy * wo..(oy + 1) * wo];
-                let iy = oy * s + ky - p;
-                let dst = &mut plane[iy * self.w..(iy + 1) * self.w];
-                let ix0 = ox0 * s + kx - p;
-                if s == 1 {
-                    for (d, v) in dst[ix0..ix0 + (ox1 - ox0)].iter_mut().zip(&seg[ox0..ox1]) {
-                        *d += *v;
-                    }
-                } else {
-                    for (d, v) in dst[ix0..].iter_mut().step_by(s).zip(&seg[ox0..ox1]) {
-                        *d += *v;
-                    }
+                let seg = &row[oy * wo + ox0..oy * wo + ox1];
+                let start = ((oy as isize + dy) as usize) * wq + (ox0 as isize + dx) as usize;
+                for (d, v) in plane[start..start + seg.len()].iter_mut().zip(seg) {
+                    *d += *v;
                 }
             }
         }
