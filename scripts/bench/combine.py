@@ -86,8 +86,8 @@ def main():
                torch=8000 / r["torch_samples_per_s"]) for r in rows]
     lines += ["", "one paper-scale epoch (8000 samples), seconds of training compute = 8000 / samples/s "
               "(excludes data loading: decoding is measured by the data cache work, not here)", ""]
-    lines += table([("stage", 6, "s"), ("batch", 5, "d"), ("threads", 7, "d"), ("fused s", 10, ".1f"),
-                    ("stock s", 10, ".1f"), ("torch s", 10, ".1f")],
+    lines += table([("stage", 6, "s"), ("batch", 5, "d"), ("threads", 7, "d"), ("fused s", 10, ".2f"),
+                    ("stock s", 10, ".2f"), ("torch s", 10, ".2f")],
                    ["stage", "batch", "threads", "fused", "stock", "torch"], ep)
     if lat_rows:
         lines += ["", "batch-1 fusion inference latency (seg encoder + depth perception + head), ms;"
