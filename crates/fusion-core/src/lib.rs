@@ -5,10 +5,11 @@
 //! - [`data`]: the on-disk dataset format every stage reads (`docs/dataset-format.md`)
 //!   and the label remap tables.
 //! - [`models`]: the segmentation net, the depth control net and the fusion heads.
-//! - [`ops`]: candle custom ops of the project's own (max-pool with a correct backward).
+//! - [`ops`]: candle custom ops of the project's own: max-pool with a correct backward,
+//!   conv2d / conv_transpose2d CPU kernels with fused bias + ReLU.
 //! - [`train`]: optimiser, losses, checkpoints, sensor-failure injection, the
 //!   shared epoch loop, in-memory data and the feature cache.
-//! - [`stages`]: one `run` per pipeline stage binary (datagen, seg, depth, fusion).
+//! - [`stages`]: one `run` per pipeline stage binary (datagen, seg, depth, fusion, evaluate).
 //! - [`eval`]: metrics, closed-loop driving, figures.
 //! - [`error`]: the project's error type; every message is one line naming the file.
 
