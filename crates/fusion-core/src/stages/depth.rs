@@ -18,7 +18,7 @@ use crate::config::depth::DepthTrainConfig;
 use crate::data::Dataset;
 use crate::error::{Error, Result};
 use crate::models::{init_pytorch_default, DepthNet};
-use crate::train::epoch::{self, write_json, LoopSpec, STREAM_INIT, STREAM_SPLIT};
+use crate::train::epoch::{self, write_json, STREAM_INIT, STREAM_SPLIT};
 use crate::train::images::check_image_size;
 use crate::train::{huber, split_by_episode, AdamW, Images, Task, Validation, Wanted};
 
@@ -165,20 +165,15 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<DepthOutcome> {
         buf: Vec::new(),
         dev,
     };
-    let outcome = epoch::run(
-        LoopSpec {
-            stage: STAGE,
-            cfg: &cfg.training,
-            run_dir: &run.path,
-            varmap: &varmap,
-            opt: &mut opt,
-            n_train: split.train.len(),
-            resume: run.resume.clone(),
-            stop_after: opts.stop_after,
-            weights_metadata: run.metadata.clone(),
-        },
-        &mut task,
-    )?;
+    let spec = run.loop_spec(
+        STAGE,
+        &cfg.training,
+        &varmap,
+        &mut opt,
+        split.train.len(),
+        opts,
+    );
+    let outcome = epoch::run(spec, &mut task)?;
     if outcome.interrupted {
         return Ok(DepthOutcome {
             weights: None,

@@ -143,6 +143,29 @@ pub fn prepare(
 }
 
 impl RunDir {
+    /// The shared epoch loop's description of a run in this folder.
+    pub fn loop_spec<'a>(
+        &'a self,
+        stage: &'a str,
+        cfg: &'a crate::train::epoch::LoopConfig,
+        varmap: &'a VarMap,
+        opt: &'a mut crate::train::adamw::AdamW,
+        n_train: usize,
+        opts: &RunOptions,
+    ) -> crate::train::epoch::LoopSpec<'a> {
+        crate::train::epoch::LoopSpec {
+            stage,
+            cfg,
+            run_dir: &self.path,
+            varmap,
+            opt,
+            n_train,
+            resume: self.resume.clone(),
+            stop_after: opts.stop_after,
+            weights_metadata: self.metadata.clone(),
+        }
+    }
+
     /// Loads the best weights into `varmap` and writes them as `file_name`
     /// with this run's metadata plus `extra`. Returns the written path.
     pub fn write_output(

@@ -16,7 +16,7 @@ use crate::config::seg::SegTrainConfig;
 use crate::data::{Dataset, LabelRemap};
 use crate::error::{Error, Result};
 use crate::models::{init_pytorch_default, SegNet};
-use crate::train::epoch::{self, write_json, LoopSpec, STREAM_INIT, STREAM_SPLIT};
+use crate::train::epoch::{self, write_json, STREAM_INIT, STREAM_SPLIT};
 use crate::train::images::check_image_size;
 use crate::train::{
     pixel_cross_entropy, split_by_episode, AdamW, Images, Task, Validation, Wanted,
@@ -195,20 +195,15 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<SegOutcome> {
         lbuf: Vec::new(),
         dev,
     };
-    let outcome = epoch::run(
-        LoopSpec {
-            stage: STAGE,
-            cfg: &cfg.training,
-            run_dir: &run.path,
-            varmap: &varmap,
-            opt: &mut opt,
-            n_train: split.train.len(),
-            resume: run.resume.clone(),
-            stop_after: opts.stop_after,
-            weights_metadata: run.metadata.clone(),
-        },
-        &mut task,
-    )?;
+    let spec = run.loop_spec(
+        STAGE,
+        &cfg.training,
+        &varmap,
+        &mut opt,
+        split.train.len(),
+        opts,
+    );
+    let outcome = epoch::run(spec, &mut task)?;
     if outcome.interrupted {
         return Ok(SegOutcome {
             weights: None,
