@@ -288,6 +288,7 @@ pub fn up_to_date(config_path: &Path, opts: &RunOptions) -> Result<bool> {
 pub fn load_config(config_path: &Path, opts: &RunOptions) -> Result<FusionTrainConfig> {
     let mut cfg = FusionTrainConfig::load(config_path)?;
     if let Some(seed) = opts.seed {
+        cfg.training.split_seed = Some(cfg.training.split_seed());
         cfg.training.seed = seed;
         cfg.run_dir = cfg.run_dir.join(format!("seed-{seed}"));
     }
@@ -328,7 +329,7 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
         &ds,
         &images,
         cfg.training.val_fraction,
-        &mut Rng::derive(seed, STREAM_SPLIT),
+        &mut Rng::derive(cfg.training.split_seed(), STREAM_SPLIT),
     )?;
     if split.train.len() < 2 {
         return Err(Error::invalid(

@@ -157,7 +157,7 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<SegOutcome> {
         &ds,
         &images,
         cfg.training.val_fraction,
-        &mut Rng::derive(seed, STREAM_SPLIT),
+        &mut Rng::derive(cfg.training.split_seed(), STREAM_SPLIT),
     )?;
     println!(
         "{STAGE:<6} {}: {} samples decoded in {:.1} s; {} train, {} validation (episodes {})",

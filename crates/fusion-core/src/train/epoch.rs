@@ -63,6 +63,18 @@ pub struct LoopConfig {
     pub val_fraction: f64,
     /// Stop after this many epochs without a better validation loss (0: never).
     pub patience: u64,
+    /// Seed of the validation split alone; `seed` when absent.
+    /// `fusion-train --seed N` sets it to the config's seed, so that every
+    /// seed of a head holds out the episodes seg-train and depth-train held out.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub split_seed: Option<u64>,
+}
+
+impl LoopConfig {
+    /// The seed of the validation split.
+    pub fn split_seed(&self) -> u64 {
+        self.split_seed.unwrap_or(self.seed)
+    }
 }
 
 impl Default for LoopConfig {
@@ -73,6 +85,7 @@ impl Default for LoopConfig {
             batch_size: 32,
             val_fraction: 0.2,
             patience: 3,
+            split_seed: None,
         }
     }
 }
