@@ -29,11 +29,11 @@ use crate::config::fusion::FusionTrainConfig;
 use crate::data::Dataset;
 use crate::error::{Error, Result};
 use crate::models::{init_pytorch_default, DepthNet, FusionHead, SegNet};
-use crate::train::epoch::{self, write_json, STREAM_INIT, STREAM_SPLIT};
+use crate::train::epoch::{self, write_json, STREAM_INIT};
 use crate::train::frozen::{load_prefixed, FrozenFile};
 use crate::train::images::check_image_size;
 use crate::train::{
-    extract_features, huber, split_by_episode, AdamW, FailureInjector, FeatureCache, Images,
+    extract_features, huber, split_for_training, AdamW, FailureInjector, FeatureCache, Images,
     RgbFailureKind, Row, SensorCondition, Task, Validation, Wanted,
 };
 
@@ -325,12 +325,7 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
     )?;
     let extract_s = t1.elapsed().as_secs_f64();
     let seed = cfg.training.seed;
-    let split = split_by_episode(
-        &ds,
-        &images,
-        cfg.training.val_fraction,
-        &mut Rng::derive(cfg.training.split_seed(), STREAM_SPLIT),
-    )?;
+    let split = split_for_training(&ds, &images, &cfg.training)?;
     if split.train.len() < 2 {
         return Err(Error::invalid(
             ds.root(),

@@ -16,10 +16,10 @@ use crate::config::seg::SegTrainConfig;
 use crate::data::{Dataset, LabelRemap};
 use crate::error::{Error, Result};
 use crate::models::{init_pytorch_default, SegNet};
-use crate::train::epoch::{self, write_json, STREAM_INIT, STREAM_SPLIT};
+use crate::train::epoch::{self, write_json, STREAM_INIT};
 use crate::train::images::check_image_size;
 use crate::train::{
-    pixel_cross_entropy, split_by_episode, AdamW, Images, Task, Validation, Wanted,
+    pixel_cross_entropy, split_for_training, AdamW, Images, Task, Validation, Wanted,
 };
 
 pub const STAGE: &str = "seg";
@@ -153,12 +153,7 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<SegOutcome> {
         },
     )?;
     let seed = cfg.training.seed;
-    let split = split_by_episode(
-        &ds,
-        &images,
-        cfg.training.val_fraction,
-        &mut Rng::derive(cfg.training.split_seed(), STREAM_SPLIT),
-    )?;
+    let split = split_for_training(&ds, &images, &cfg.training)?;
     println!(
         "{STAGE:<6} {}: {} samples decoded in {:.1} s; {} train, {} validation (episodes {})",
         ds.root().display(),
