@@ -326,14 +326,10 @@ pub fn is_current(cfg: &DatagenConfig) -> Result<bool> {
     Ok(true)
 }
 
-/// Writes `bytes` to `path` through a temporary file in the same folder.
+/// Writes `bytes` to `path` through a temporary file in the same folder
+/// (the project's one atomic writer, `train::io::write_bytes_atomic`).
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
-    let name = path
-        .file_name()
-        .map_or_else(|| "out".into(), |n| n.to_string_lossy().into_owned());
-    let tmp = path.with_file_name(format!(".{name}.partial"));
-    std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+    Ok(crate::train::io::write_bytes_atomic(path, bytes)?)
 }
 
 // ------------------------------------------------------------ preview
