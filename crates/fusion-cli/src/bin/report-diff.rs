@@ -13,7 +13,9 @@ use fusion_core::eval::regression;
 #[derive(Parser)]
 #[command(version)]
 struct Args {
+    /// The committed report, e.g. fixtures/expected/ci-report.json.
     expected: PathBuf,
+    /// The fresh report, e.g. runs/ci/eval/report.json.
     actual: PathBuf,
 }
 
