@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # CI's regression check: the whole pipeline (ci profile) on the committed
 # fixtures through the real binaries, then its report.json against the
-# committed fixtures/expected/ci-report.json (integers, booleans, strings and
-# sha256 exactly; floats to 1e-4 relative: fusion_core::eval::regression).
+# committed fixtures/expected/ci-report.json (integers, booleans and strings
+# exactly; floats to 1e-4 relative; paths and weight hashes ignored: fusion_core::eval::regression).
 #
 #   scripts/ci-regression.sh            check
 #   scripts/ci-regression.sh --update   accept the current report as expected
