@@ -41,8 +41,8 @@ fn run(args: Args) -> anyhow::Result<()> {
     }
     for c in &r.closed_loop {
         println!(
-            "closed loop video {}: {:<14} {:<14} {:<11} {}/{} turns, {} lane departures, {} curb contacts",
-            c.video, c.model, c.weather, c.sensors, c.summary.successes, c.summary.drives, c.summary.lane_departures, c.summary.curb_contacts
+            "closed loop video {}: {:<14} {:<14} {:<11} {}/{} turns clean, {}/{} through, {} lane departures, {} curb contacts",
+            c.video, c.model, c.weather, c.sensors, c.summary.successes, c.summary.drives, c.summary.completions, c.summary.drives, c.summary.lane_departures, c.summary.curb_contacts
         );
     }
     let t = &out.timing;

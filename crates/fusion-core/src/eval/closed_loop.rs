@@ -125,6 +125,8 @@ pub struct DriveSummary {
     pub drives: usize,
     pub successes: usize,
     pub success_rate: f64,
+    /// Drives that got through the turn at all (possibly out of lane or over a curb).
+    pub completions: usize,
     pub lane_departures: u32,
     pub curb_contacts: u32,
     pub mean_abs_lateral_m: f64,
@@ -141,6 +143,7 @@ pub fn summarise(results: &[DriveResult]) -> DriveSummary {
         } else {
             successes as f64 / n as f64
         },
+        completions: results.iter().filter(|r| r.completed).count(),
         lane_departures: results.iter().map(|r| r.lane_departures).sum(),
         curb_contacts: results.iter().map(|r| r.curb_contacts).sum(),
         mean_abs_lateral_m: if n == 0 {
