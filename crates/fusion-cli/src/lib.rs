@@ -28,3 +28,47 @@ pub fn finish(result: anyhow::Result<()>) -> ExitCode {
         }
     }
 }
+
+/// The flags every training stage takes (flattened into each binary's `Args`).
+#[derive(clap::Args, Debug)]
+pub struct TrainArgs {
+    /// Stage config (TOML), e.g. configs/quick/<stage>.toml.
+    #[arg(long)]
+    pub config: std::path::PathBuf,
+    /// Continue from <run_dir>/checkpoint.safetensors.
+    #[arg(long, conflicts_with = "reuse")]
+    pub resume: bool,
+    /// Do nothing if the run folder already holds this stage's output from
+    /// this same config (for pipelines); refuse one from another config.
+    #[arg(long)]
+    pub reuse: bool,
+    /// Exit after this many completed epochs, as if killed (for testing --resume).
+    #[arg(long, value_name = "EPOCHS")]
+    pub stop_after: Option<u64>,
+}
+
+/// Runs a training stage: with `--reuse`, skips it when `up_to_date` says
+/// its output is current; otherwise `run`s it with the flags' options.
+pub fn train_stage(
+    args: &TrainArgs,
+    opts: fusion_core::stages::RunOptions,
+    up_to_date: impl FnOnce(
+        &std::path::Path,
+        &fusion_core::stages::RunOptions,
+    ) -> fusion_core::Result<bool>,
+    run: impl FnOnce(&std::path::Path, &fusion_core::stages::RunOptions) -> fusion_core::Result<()>,
+) -> ExitCode {
+    let opts = fusion_core::stages::RunOptions {
+        resume: args.resume,
+        stop_after: args.stop_after,
+        ..opts
+    };
+    finish((|| {
+        if args.reuse && up_to_date(&args.config, &opts)? {
+            println!("{}: up to date", args.config.display());
+            return Ok(());
+        }
+        run(&args.config, &opts)?;
+        Ok(())
+    })())
+}
