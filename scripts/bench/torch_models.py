@@ -112,16 +112,37 @@ class Conditional(nn.Module):
         return torch.tanh(self.fc2(F.relu(self.fc1(f))))
 
 
+class Standardise(nn.Module):
+    """(x - mean) / std per feature; constants set from the training features."""
+
+    def __init__(self, dim):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("std", torch.ones(dim))
+
+    def forward(self, x):
+        return (x - self.mean) / self.std
+
+
+class InputStats(nn.Module):
+    def __init__(self, depth_dim, embedding_dim):
+        super().__init__()
+        self.depth, self.embedding = Standardise(depth_dim), Standardise(embedding_dim)
+
+
 class FusionHead(nn.Module):
-    """Conditional mode: C = tanh(fc2(ReLU(fc1(F)))), control on concat(F, C)."""
+    """Conditional mode with standardised inputs (the default):
+    C = tanh(fc2(ReLU(fc1(F)))), control on concat(F, C)."""
 
     def __init__(self, depth_dim=5, embedding_dim=64, cond_size=1):
         super().__init__()
         f = depth_dim + embedding_dim
+        self.standardise = InputStats(depth_dim, embedding_dim)
         self.conditional = Conditional(f, 10, cond_size)
         self.control = Control(f + cond_size, 10)
 
     def forward(self, d, e):
+        d, e = self.standardise.depth(d), self.standardise.embedding(e)
         f = torch.cat([d, e], 1)  # [B, 69], depth first
         c = self.conditional(f)  # [B, S]
         return self.control(torch.cat([f, c], 1))  # [B, 1]

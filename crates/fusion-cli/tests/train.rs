@@ -313,6 +313,10 @@ fn fusion_heads_have_the_contract_names() {
         want.extend([
             "control.fc2.bias [1]".into(),
             "control.fc2.weight [1, 10]".into(),
+            "standardise.depth.mean [5]".into(),
+            "standardise.depth.std [5]".into(),
+            "standardise.embedding.mean [64]".into(),
+            "standardise.embedding.std [64]".into(),
         ]);
         want.sort();
         assert_eq!(
@@ -321,6 +325,69 @@ fn fusion_heads_have_the_contract_names() {
             "{mode}"
         );
     }
+}
+
+/// The f32 values of tensor `name` of a safetensors file.
+fn tensor_values(path: &Path, name: &str) -> Vec<f32> {
+    let bytes = fs::read(path).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let t = st.tensor(name).unwrap();
+    t.data()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect()
+}
+
+#[test]
+fn fusion_head_is_standardised_with_the_training_split_statistics() {
+    use fusion_core::data::Dataset;
+    use fusion_core::stages::fusion::{load_config, load_producers};
+    use fusion_core::train::{extract_features, split_for_training, Images, Wanted};
+    let f = fixture();
+    let dir = tempfile::tempdir_in(&f.root).unwrap();
+    let run_dir = dir.path().join("run");
+    let cfg_path = write(
+        &dir.path().join("f.toml"),
+        &fusion_toml(f, &run_dir, "conditional", 3, ""),
+    );
+    ok(&run(FUSION, &["--config", &cfg_path]));
+    let out = run_dir.join("fusion.safetensors");
+    // The reference: the same producers' features of the same training split.
+    let cfg = load_config(Path::new(&cfg_path), &Default::default()).unwrap();
+    let producers = load_producers(&cfg, Path::new(&cfg_path)).unwrap();
+    let ds = Dataset::open(&cfg.train_data).unwrap();
+    let wanted = Wanted {
+        rgb: true,
+        labels: None,
+        depth_max_m: Some(cfg.depth.max_depth_m),
+    };
+    let images = Images::load(&ds, wanted).unwrap();
+    let dev = candle_core::Device::Cpu;
+    let cache = extract_features(&producers.seg, &producers.depth, &images, 8, &dev).unwrap();
+    let split = split_for_training(&ds, &images, &cfg.training).unwrap();
+    assert!(!split.val.is_empty());
+    let want = cache.input_stats(&split.train);
+    let all: Vec<usize> = (0..images.n).collect();
+    let close = |a: &[f32], b: &[f32]| {
+        a.len() == b.len()
+            && a.iter()
+                .zip(b)
+                .all(|(x, y)| (x - y).abs() <= 1e-5 * (1.0 + y.abs()))
+    };
+    let got = tensor_values(&out, "standardise.embedding.mean");
+    assert!(close(&got, &want.embedding_mean));
+    assert!(!close(&got, &cache.input_stats(&all).embedding_mean));
+    assert!(close(
+        &tensor_values(&out, "standardise.embedding.std"),
+        &want.embedding_std
+    ));
+    assert!(close(
+        &tensor_values(&out, "standardise.depth.mean"),
+        &want.depth_mean
+    ));
+    let std = tensor_values(&out, "standardise.depth.std");
+    assert!(close(&std, &want.depth_std));
+    assert!(std.iter().all(|&s| s > 0.0));
 }
 
 #[test]

@@ -4,6 +4,7 @@
 
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
+use fusion_core::models::fusion::{self, InputStats};
 use fusion_core::models::{
     init_pytorch_default, DepthNet, DepthNetConfig, FusionConfig, FusionHead, FusionMode, SegNet,
     SegNetConfig,
@@ -332,10 +333,98 @@ fn fusion_head_tensor_names() {
             ]),
         ),
     ];
+    let stats: [(&str, &[usize]); 4] = [
+        ("standardise.depth.mean", &[5]),
+        ("standardise.depth.std", &[5]),
+        ("standardise.embedding.mean", &[64]),
+        ("standardise.embedding.std", &[64]),
+    ];
     for (mode, want) in cases {
-        let (vm, _) = build(1, |vb| FusionHead::new(&fusion_cfg(mode), vb));
+        let plain = FusionConfig {
+            standardise: false,
+            ..fusion_cfg(mode)
+        };
+        let (vm, _) = build(1, |vb| FusionHead::new(&plain, vb));
         assert_eq!(names(&vm), want, "{mode:?}");
+        let (vm, _) = build(1, |vb| FusionHead::new(&fusion_cfg(mode), vb));
+        let mut want = [want, literal(&stats)].concat();
+        want.sort();
+        assert_eq!(names(&vm), want, "{mode:?} standardised");
     }
+}
+
+#[test]
+fn standardised_head_is_the_plain_head_on_standardised_inputs_and_its_statistics_stay_fixed() {
+    let mut rng = Rng::new(60);
+    let b = 16;
+    // Inputs far from unit scale, as the seg embedding is.
+    let d = (randn(&mut rng, &[b, 5], 0.4) + 0.8).unwrap();
+    let e = (randn(&mut rng, &[b, 64], 12.0) - 7.0).unwrap();
+    let stats = InputStats {
+        depth_mean: (0..5).map(|i| 0.1 * i as f32).collect(),
+        depth_std: (0..5).map(|i| 0.3 + 0.1 * i as f32).collect(),
+        embedding_mean: (0..64).map(|i| i as f32 - 30.0).collect(),
+        embedding_std: (0..64).map(|i| 5.0 + 0.2 * i as f32).collect(),
+    };
+    let vec = |v: &[f32]| Tensor::from_slice(v, v.len(), &Device::Cpu).unwrap();
+    let ds = d
+        .broadcast_sub(&vec(&stats.depth_mean))
+        .unwrap()
+        .broadcast_div(&vec(&stats.depth_std))
+        .unwrap();
+    let es = e
+        .broadcast_sub(&vec(&stats.embedding_mean))
+        .unwrap()
+        .broadcast_div(&vec(&stats.embedding_std))
+        .unwrap();
+    let y = uniform(&mut rng, &[b, 1], -0.3, 0.3);
+    for mode in ALL_MODES {
+        let (vm, head) = build(61, |vb| FusionHead::new(&fusion_cfg(mode), vb));
+        let plain_cfg = FusionConfig {
+            standardise: false,
+            ..fusion_cfg(mode)
+        };
+        let (_, plain) = build(61, |vb| FusionHead::new(&plain_cfg, vb));
+        head.set_input_stats(&vm, &stats).unwrap();
+        let got = head.forward(&d, &e).unwrap().to_vec2::<f32>().unwrap();
+        let want = plain.forward(&ds, &es).unwrap().to_vec2::<f32>().unwrap();
+        for (g, w) in got.iter().flatten().zip(want.iter().flatten()) {
+            assert!(
+                (g - w).abs() <= 1e-5 * (1.0 + w.abs()),
+                "{mode:?}: {g} vs {w}"
+            );
+        }
+        // Trained as the stage trains it: the statistics are not variables
+        // of the optimiser, so neither steps nor weight decay move them.
+        let fixed = |vm: &VarMap| {
+            values(vm)
+                .into_iter()
+                .filter(|(k, _)| !fusion::is_trained(k))
+                .collect::<Vec<_>>()
+        };
+        let before = fixed(&vm);
+        assert_eq!(before.len(), 4);
+        let cfg = AdamWConfig {
+            lr: 1e-2,
+            weight_decay: 0.5,
+            ..Default::default()
+        };
+        let mut opt = AdamW::from_varmap_where(&vm, cfg, fusion::is_trained).unwrap();
+        assert!(opt.names().iter().all(|n| fusion::is_trained(n)));
+        for _ in 0..5 {
+            let loss = huber(&head.forward(&d, &e).unwrap(), &y).unwrap();
+            opt.backward_step(&loss).unwrap();
+        }
+        assert_eq!(fixed(&vm), before, "{mode:?}");
+    }
+    // Bad statistics are refused.
+    let (vm, head) = build(62, |vb| FusionHead::new(&FusionConfig::default(), vb));
+    let mut bad = stats.clone();
+    bad.depth_std[2] = 0.0;
+    assert!(head.set_input_stats(&vm, &bad).is_err());
+    bad = stats.clone();
+    bad.embedding_mean.pop();
+    assert!(head.set_input_stats(&vm, &bad).is_err());
 }
 
 // ---------------------------------------------------------------- configs and init

@@ -111,7 +111,9 @@ pub fn train_step(stage: Stage, b: usize, seed: u64, kernels: Kernels) -> Result
             let (vm, net) = build(seed, |vb| DepthNet::new(&depth_config(kernels), vb))?;
             let x = uniform(&mut rng, &[b, 1, SIDE, SIDE], 0.0, 1.0)?;
             let y = uniform(&mut rng, &[b, 1], -1.0, 1.0)?;
-            let mut opt = AdamW::from_varmap(&vm, opt_cfg)?;
+            // As fusion-train: the input statistics are constants.
+            let mut opt =
+                AdamW::from_varmap_where(&vm, opt_cfg, crate::models::fusion::is_trained)?;
             Box::new(move || {
                 let loss = huber(&net.forward(&x)?, &y)?; // [B, 1] vs [B, 1] -> []
                 opt.backward_step(&loss)?;
@@ -135,7 +137,9 @@ pub fn train_step(stage: Stage, b: usize, seed: u64, kernels: Kernels) -> Result
             let d = normal(&mut rng, &[b, 5])?;
             let e = normal(&mut rng, &[b, 64])?;
             let y = uniform(&mut rng, &[b, 1], -1.0, 1.0)?;
-            let mut opt = AdamW::from_varmap(&vm, opt_cfg)?;
+            // As fusion-train: the input statistics are constants.
+            let mut opt =
+                AdamW::from_varmap_where(&vm, opt_cfg, crate::models::fusion::is_trained)?;
             Box::new(move || {
                 let loss = huber(&head.forward(&d, &e)?, &y)?; // ([B,5], [B,64]) -> [B,1] -> []
                 opt.backward_step(&loss)?;

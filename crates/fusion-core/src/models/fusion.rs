@@ -23,6 +23,17 @@
 //!   et al.'s gating network normalises its weights); the gate sees both
 //!   projections, so it can tell which sensor looks broken.
 //!
+//! Input standardisation (`standardise = true`, the default): every head
+//! first maps `d` and `e` to `(x - mean) / std` per feature, with the mean
+//! and standard deviation of the training split's cached features, stored
+//! as constants under `standardise.{depth,embedding}.{mean,std}` (never
+//! trained). The seg embedding is the output of a linear layer whose scale
+//! is arbitrary (feature standard deviations 6-18 on the quick data) while
+//! the live depth features are ~0.4, so without it the control layers'
+//! first steps are dominated by the embedding; with it every head of the
+//! ablation sees inputs of unit scale. A feature constant over the training
+//! set (a dead depth ReLU) gets std 1, so it stays a constant 0.
+//!
 //! The output is linear (no tanh), as the depth net's layer 12: steering targets
 //! lie in [-1, 1], Huber loss on a linear output has no vanishing gradient near
 //! the bounds, and evaluation clamps to [-1, 1].
@@ -32,7 +43,7 @@
 //! `weighted-sum`; `conditional` `[B, S]`: the vector C.
 
 use candle_core::{bail, Result, Tensor, D};
-use candle_nn::{linear, Linear, Module, VarBuilder};
+use candle_nn::{linear, Init, Linear, Module, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
 /// Which fusion head.
@@ -75,6 +86,9 @@ pub struct FusionConfig {
     pub cond_activation: CondActivation,
     /// `weighted-sum`: size P both sensors are projected to (16).
     pub projection_dim: usize,
+    /// Standardise both inputs with the training features' mean and std
+    /// (see the module docs).
+    pub standardise: bool,
 }
 
 impl Default for FusionConfig {
@@ -88,6 +102,7 @@ impl Default for FusionConfig {
             cond_size: 1,
             cond_activation: CondActivation::Tanh,
             projection_dim: 16,
+            standardise: true,
         }
     }
 }
@@ -124,6 +139,45 @@ impl Control {
     }
 }
 
+/// Prefix of the standardisation constants in a head's file; they are set
+/// from data ([`FusionHead::set_input_stats`]) and never trained.
+pub const STATS_PREFIX: &str = "standardise";
+
+/// Whether variable `name` of a head is trained (everything but the
+/// standardisation constants).
+pub fn is_trained(name: &str) -> bool {
+    !name.starts_with(&format!("{STATS_PREFIX}."))
+}
+
+/// Per-feature mean and standard deviation of the head's two inputs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InputStats {
+    pub depth_mean: Vec<f32>,
+    pub depth_std: Vec<f32>,
+    pub embedding_mean: Vec<f32>,
+    pub embedding_std: Vec<f32>,
+}
+
+/// `(x - mean) / std` over the last dimension: `[B, N]`, `[N]`, `[N]`.
+#[derive(Debug, Clone)]
+struct Standardise {
+    mean: Tensor,
+    std: Tensor,
+}
+
+impl Standardise {
+    fn new(dim: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            mean: vb.get_with_hints(dim, "mean", Init::Const(0.0))?,
+            std: vb.get_with_hints(dim, "std", Init::Const(1.0))?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        x.broadcast_sub(&self.mean)?.broadcast_div(&self.std)
+    }
+}
+
 #[derive(Debug, Clone)]
 enum Head {
     Conditional {
@@ -149,6 +203,8 @@ enum Head {
 pub struct FusionHead {
     head: Head,
     control: Control,
+    /// (depth, embedding) standardisation, when configured.
+    standardise: Option<(Standardise, Standardise)>,
     depth_dim: usize,
     embedding_dim: usize,
 }
@@ -156,7 +212,8 @@ pub struct FusionHead {
 impl FusionHead {
     /// Builds the head. Tensor names: `control.fc{1,2}.*` always, plus
     /// `conditional.fc{1,2}.*` (conditional), `multiplier.{depth,embedding}.*`
-    /// (multiplier), `project.{depth,embedding}.*` and `gate.*` (weighted-sum).
+    /// (multiplier), `project.{depth,embedding}.*` and `gate.*` (weighted-sum),
+    /// and `standardise.{depth,embedding}.{mean,std}` with `standardise`.
     pub fn new(cfg: &FusionConfig, vb: VarBuilder) -> Result<Self> {
         let sizes = [
             ("depth_dim", cfg.depth_dim),
@@ -200,12 +257,59 @@ impl FusionHead {
                 (head, cfg.projection_dim)
             }
         };
+        let standardise = if cfg.standardise {
+            let st = vb.pp(STATS_PREFIX);
+            Some((
+                Standardise::new(cfg.depth_dim, st.pp("depth"))?,
+                Standardise::new(cfg.embedding_dim, st.pp("embedding"))?,
+            ))
+        } else {
+            None
+        };
         Ok(Self {
             head,
             control: Control::new(control_in, cfg.control_hidden, vb.pp("control"))?,
+            standardise,
             depth_dim: cfg.depth_dim,
             embedding_dim: cfg.embedding_dim,
         })
+    }
+
+    /// Sets the standardisation constants in `varmap` (the head's own, from
+    /// which it was built). Standard deviations must be positive.
+    pub fn set_input_stats(&self, varmap: &VarMap, stats: &InputStats) -> Result<()> {
+        if self.standardise.is_none() {
+            bail!("fusion head: built with standardise = false")
+        }
+        let parts = [
+            ("depth", &stats.depth_mean, &stats.depth_std, self.depth_dim),
+            (
+                "embedding",
+                &stats.embedding_mean,
+                &stats.embedding_std,
+                self.embedding_dim,
+            ),
+        ];
+        for (name, mean, std, dim) in parts {
+            if mean.len() != dim || std.len() != dim {
+                bail!("fusion head: {name} statistics must have {dim} entries")
+            }
+            if let Some(s) = std.iter().find(|s| !(s.is_finite() && **s > 0.0)) {
+                bail!("fusion head: {name} standard deviation {s} is not positive")
+            }
+            let data = varmap
+                .data()
+                .lock()
+                .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+            for (what, values) in [("mean", mean), ("std", std)] {
+                let key = format!("{STATS_PREFIX}.{name}.{what}");
+                let Some(var) = data.get(&key) else {
+                    bail!("fusion head: {key} is not in this head's VarMap")
+                };
+                var.set(&Tensor::from_slice(values, dim, var.device())?)?;
+            }
+        }
+        Ok(())
     }
 
     /// Steering only: `([B, 5], [B, 64]) -> [B, 1]`.
@@ -226,6 +330,10 @@ impl FusionHead {
                 embedding.dims()
             )
         }
+        let (depth, embedding) = match &self.standardise {
+            Some((sd, se)) => (&sd.forward(depth)?, &se.forward(embedding)?),
+            None => (depth, embedding),
+        };
         match &self.head {
             Head::Conditional {
                 fc1,

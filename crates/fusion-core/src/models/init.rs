@@ -10,7 +10,9 @@
 //! `fan_in = shape[1] * prod(shape[2..])` of the weight, as PyTorch's
 //! `_calculate_fan_in_and_fan_out` (for a transposed conv `[in, out, k, k]`
 //! that is `out * k * k`, as in PyTorch). Variables are visited in sorted name
-//! order, so the result does not depend on construction order.
+//! order, so the result does not depend on construction order. Variables
+//! named `*.mean` or `*.std` are data statistics (a fusion head's input
+//! standardisation), set from data by their owner: left as constructed.
 
 use candle_core::{bail, Result, Tensor};
 use candle_nn::VarMap;
@@ -31,6 +33,9 @@ pub fn init_pytorch_default(varmap: &VarMap, rng: &mut Rng) -> Result<()> {
     let mut names: Vec<&String> = data.keys().collect();
     names.sort();
     for name in names {
+        if name.ends_with(".mean") || name.ends_with(".std") {
+            continue;
+        }
         let var = &data[name];
         let fan = if name.ends_with(".weight") {
             fan_in(var.dims())

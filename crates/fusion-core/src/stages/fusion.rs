@@ -28,7 +28,7 @@ use super::run_dir::{precheck, prepare, RunOptions};
 use crate::config::fusion::FusionTrainConfig;
 use crate::data::Dataset;
 use crate::error::{Error, Result};
-use crate::models::{init_pytorch_default, DepthNet, FusionHead, SegNet};
+use crate::models::{fusion, init_pytorch_default, DepthNet, FusionHead, SegNet};
 use crate::train::epoch::{self, write_json, STREAM_INIT};
 use crate::train::frozen::{load_prefixed, FrozenFile};
 use crate::train::images::check_image_size;
@@ -354,8 +354,12 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
         VarBuilder::from_varmap(&varmap, DType::F32, &dev),
     )?;
     init_pytorch_default(&varmap, &mut Rng::derive(seed, STREAM_INIT))?;
-    // Only the head's variables: the producers are frozen.
-    let mut opt = AdamW::from_varmap(&varmap, cfg.optimiser.clone())?;
+    if cfg.head.standardise {
+        head.set_input_stats(&varmap, &cache.input_stats(&split.train))?;
+    }
+    // Only the head's trained variables: the producers are frozen, the input
+    // statistics are constants.
+    let mut opt = AdamW::from_varmap_where(&varmap, cfg.optimiser.clone(), fusion::is_trained)?;
     let resolved =
         serde_json::to_value(&cfg).map_err(|e| Error::Compute(format!("config to JSON: {e}")))?;
     let mut run = prepare(&cfg.run_dir, STAGE, &resolved, config_path, opts)?;

@@ -131,11 +131,22 @@ impl AdamW {
 
     /// Optimises every variable of `varmap`, by its name.
     pub fn from_varmap(varmap: &VarMap, cfg: AdamWConfig) -> Result<Self> {
+        Self::from_varmap_where(varmap, cfg, |_| true)
+    }
+
+    /// Optimises the variables of `varmap` whose name passes `trained`
+    /// (constants such as a head's input statistics stay out of it).
+    pub fn from_varmap_where(
+        varmap: &VarMap,
+        cfg: AdamWConfig,
+        trained: impl Fn(&str) -> bool,
+    ) -> Result<Self> {
         let vars = varmap
             .data()
             .lock()
             .map_err(|_| TrainError::Mismatch("VarMap lock poisoned".into()))?
             .iter()
+            .filter(|(k, _)| trained(k))
             .map(|(k, v)| (k.clone(), v.clone()))
             .collect();
         Self::new(vars, cfg)

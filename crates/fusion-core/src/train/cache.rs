@@ -15,6 +15,7 @@ use candle_core::{Device, Tensor};
 
 use super::images::Images;
 use crate::error::{Error, Result};
+use crate::models::fusion::InputStats;
 use crate::models::{DepthNet, SegNet};
 
 /// Cached producer outputs of a set of samples (see the module docs).
@@ -83,7 +84,56 @@ pub fn extract_features(
     })
 }
 
+/// Mean and standard deviation (population, f64 sums) of each column of
+/// the `rows` of `values` (`dim` columns). A column constant over the rows
+/// gets std 1, so that standardising maps it to a constant 0.
+fn column_stats(values: &[f32], dim: usize, rows: &[usize]) -> (Vec<f32>, Vec<f32>) {
+    let n = rows.len().max(1) as f64;
+    let mut mean = vec![0f64; dim];
+    for &i in rows {
+        for (m, &x) in mean.iter_mut().zip(&values[i * dim..(i + 1) * dim]) {
+            *m += f64::from(x);
+        }
+    }
+    mean.iter_mut().for_each(|m| *m /= n);
+    let mut var = vec![0f64; dim];
+    for &i in rows {
+        for ((v, &x), m) in var
+            .iter_mut()
+            .zip(&values[i * dim..(i + 1) * dim])
+            .zip(&mean)
+        {
+            *v += (f64::from(x) - m).powi(2);
+        }
+    }
+    let std = var
+        .iter()
+        .map(|v| {
+            let s = (v / n).sqrt();
+            if s > 1e-6 {
+                s as f32
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    (mean.iter().map(|&m| m as f32).collect(), std)
+}
+
 impl FeatureCache {
+    /// Per-feature statistics of samples `rows` (the training split), for
+    /// the head's input standardisation.
+    pub fn input_stats(&self, rows: &[usize]) -> InputStats {
+        let (depth_mean, depth_std) = column_stats(&self.depth, self.depth_dim, rows);
+        let (embedding_mean, embedding_std) = column_stats(&self.emb, self.emb_dim, rows);
+        InputStats {
+            depth_mean,
+            depth_std,
+            embedding_mean,
+            embedding_std,
+        }
+    }
+
     /// Head inputs for `(depth row, embedding row)` pairs: `[B, 5]` and
     /// `[B, 64]`, assembled through the two buffers.
     pub fn batch(
@@ -111,5 +161,21 @@ impl FeatureCache {
             Tensor::from_slice(dbuf, (b, dd), dev)?,
             Tensor::from_slice(ebuf, (b, ed), dev)?,
         ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn column_stats_are_population_mean_and_std_of_the_chosen_rows() {
+        // 4 rows x 2 columns; column 1 is constant on rows 0, 1, 3.
+        let v = [1.0, 5.0, 3.0, 5.0, 100.0, -7.0, 5.0, 5.0];
+        let (mean, std) = column_stats(&v, 2, &[0, 1, 3]);
+        assert_eq!(mean, vec![3.0, 5.0]);
+        let want = (8.0f32 / 3.0).sqrt(); // deviations -2, 0, 2
+        assert!((std[0] - want).abs() < 1e-6, "{std:?}");
+        assert_eq!(std[1], 1.0, "a constant column gets std 1");
     }
 }
