@@ -6,8 +6,8 @@ use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use fusion_core::models::fusion::{self, InputStats};
 use fusion_core::models::{
-    init_pytorch_default, DepthNet, DepthNetConfig, FusionConfig, FusionHead, FusionMode, SegNet,
-    SegNetConfig,
+    init_pytorch_default, recycle_dead_filters, DepthNet, DepthNetConfig, FusionConfig, FusionHead,
+    FusionMode, SegNet, SegNetConfig,
 };
 use fusion_core::train::{
     huber, load_checkpoint, load_weights_strict, pixel_cross_entropy, save_checkpoint,
@@ -491,6 +491,61 @@ fn depth_batch(seed: u64, b: usize) -> (Tensor, Tensor) {
         .unwrap();
     let y = ((level.reshape((b, 1)).unwrap() * 2.0).unwrap() - 1.1).unwrap();
     (x, y)
+}
+
+/// Sets output unit `unit` of layer `prefix` to all-negative weights and
+/// bias: on non-negative inputs its ReLU is 0 everywhere (a dead filter).
+fn kill_unit(vm: &VarMap, prefix: &str, unit: usize) {
+    let data = vm.data().lock().unwrap();
+    for (name, scale) in [("weight", -1.0f32), ("bias", -1.0)] {
+        let var = &data[&format!("{prefix}.{name}")];
+        let dims = var.dims().to_vec();
+        let row: usize = dims[1..].iter().product();
+        let mut v = var.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        v[unit * row..(unit + 1) * row].fill(scale);
+        var.set(&Tensor::from_vec(v, dims.as_slice(), &Device::Cpu).unwrap())
+            .unwrap();
+    }
+}
+
+#[test]
+fn recycling_dead_filters_keeps_the_function_and_revives_them() {
+    let (vm, net) = build(23, |vb| DepthNet::new(&DepthNetConfig::default(), vb));
+    let (x, _) = depth_batch(24, 8);
+    kill_unit(&vm, "perception.conv2", 1);
+    kill_unit(&vm, "perception.conv3", 3);
+    let dead = net.dead_filters(&x).unwrap();
+    assert!(dead[1].contains(&1) && dead[2].contains(&3), "{dead:?}");
+    // Depth feature 3 is 0 for every input.
+    let f = net.features(&x).unwrap().to_vec2::<f32>().unwrap();
+    assert!(f.iter().all(|row| row[3] == 0.0));
+    let before = net.forward(&x).unwrap().to_vec2::<f32>().unwrap();
+    let counts = recycle_dead_filters(&net, &vm, &x, &mut Rng::new(25)).unwrap();
+    assert_eq!(
+        counts,
+        [dead[0].len(), dead[1].len(), dead[2].len()],
+        "every dead filter is recycled"
+    );
+    // The readers of a recycled filter are zeroed: same steering.
+    let after = net.forward(&x).unwrap().to_vec2::<f32>().unwrap();
+    for (a, b) in after.iter().flatten().zip(before.iter().flatten()) {
+        assert!((a - b).abs() <= 1e-6 * (1.0 + b.abs()), "{a} vs {b}");
+    }
+    let fc1 = net_weight(&vm, "control.fc1.weight");
+    assert!(
+        fc1.iter().all(|row| row[3] == 0.0),
+        "control.fc1 reads feature 3"
+    );
+    // ... and the filters respond again.
+    let dead = net.dead_filters(&x).unwrap();
+    assert!(!dead[1].contains(&1) && !dead[2].contains(&3), "{dead:?}");
+    let f = net.features(&x).unwrap().to_vec2::<f32>().unwrap();
+    assert!(f.iter().any(|row| row[3] > 0.0));
+}
+
+fn net_weight(vm: &VarMap, name: &str) -> Vec<Vec<f32>> {
+    let data = vm.data().lock().unwrap();
+    data[name].as_tensor().to_vec2::<f32>().unwrap()
 }
 
 #[test]

@@ -26,6 +26,11 @@ pub struct DepthTrainConfig {
     /// Depth is clipped to this many metres and divided by it: input in [0, 1].
     #[serde(default = "default_max_depth")]
     pub max_depth_m: f32,
+    /// After each epoch, re-draw the filters that are dead on a probe of
+    /// training samples and zero their readers (ReDo; see
+    /// `models::depth_net::recycle_dead_filters`). The paper trains without.
+    #[serde(default = "default_true")]
+    pub recycle_dead_filters: bool,
     #[serde(default)]
     pub model: DepthNetConfig,
     #[serde(default)]
@@ -35,6 +40,10 @@ pub struct DepthTrainConfig {
 }
 
 /// Checks a `max_depth_m` value; `field` names it.
+fn default_true() -> bool {
+    true
+}
+
 pub fn check_max_depth(path: &Path, field: &str, v: f32) -> Result<()> {
     if !(v.is_finite() && v > 0.0 && v <= fusion_sim::MAX_DEPTH_M) {
         return Err(Error::field(

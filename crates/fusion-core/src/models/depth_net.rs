@@ -235,6 +235,72 @@ impl DepthNet {
     }
 }
 
+/// Conv layers of the perception, in order, as their tensor prefixes.
+pub const CONV_LAYERS: [&str; 3] = ["perception.conv1", "perception.conv2", "perception.conv3"];
+
+impl DepthNet {
+    /// Per conv layer (see [`CONV_LAYERS`]), the filters whose ReLU output is
+    /// zero on every pixel of every sample of `x` `[B, 1, 128, 128]`: dead
+    /// units, which get no gradient. A dead `conv3` filter is a depth feature
+    /// that is always 0.
+    pub fn dead_filters(&self, x: &Tensor) -> Result<[Vec<usize>; 3]> {
+        let trace = self.detached().trace(x)?;
+        let mut out: [Vec<usize>; 3] = Default::default();
+        for (layer, name) in ["relu1", "relu2", "relu3"].iter().enumerate() {
+            let Some((_, r)) = trace.iter().find(|(n, _)| n == name) else {
+                bail!("depth net: trace has no {name}")
+            };
+            // [B, C, H, W] -> [C, B*H*W] -> per-filter maximum [C]
+            let peak = r
+                .transpose(0, 1)?
+                .flatten_from(1)?
+                .max(1)?
+                .to_vec1::<f32>()?;
+            out[layer] = peak
+                .iter()
+                .enumerate()
+                .filter(|(_, &m)| m <= 0.0)
+                .map(|(f, _)| f)
+                .collect();
+        }
+        Ok(out)
+    }
+}
+
+/// Recycles the filters dead on `probe` (after ReDo, Sokar et al., ICML
+/// 2023, "The dormant neuron phenomenon in deep reinforcement learning"):
+/// each one's incoming weights and bias are re-drawn from the init rule and
+/// the weights that read it in the next layer are zeroed, so the function
+/// the net computes is unchanged while the filter can learn again. Returns
+/// the count per conv layer. The depth net loses features this way during
+/// training (2-4 of 5 on the quick data without it): a dead `conv3` filter is
+/// a depth feature that is 0 for every input, for the depth net's control and
+/// for every fusion head.
+pub fn recycle_dead_filters(
+    net: &DepthNet,
+    varmap: &candle_nn::VarMap,
+    probe: &Tensor,
+    rng: &mut fusion_sim::Rng,
+) -> Result<[usize; 3]> {
+    let dead = net.dead_filters(probe)?;
+    let k = net.conv1.weight().dim(2)?;
+    // Spatial size of one feature channel in the flatten before control.fc1.
+    let per_feature = net.fc1.weight().dim(1)? / net.conv3.weight().dim(0)?;
+    let next: [(&str, usize); 3] = [
+        (CONV_LAYERS[1], k * k),
+        (CONV_LAYERS[2], k * k),
+        ("control.fc1", per_feature),
+    ];
+    for (layer, filters) in dead.iter().enumerate() {
+        for &f in filters {
+            super::init::redraw_unit(varmap, CONV_LAYERS[layer], f, rng)?;
+            let (prefix, width) = next[layer];
+            super::init::zero_input_group(varmap, prefix, f, width)?;
+        }
+    }
+    Ok([dead[0].len(), dead[1].len(), dead[2].len()])
+}
+
 impl Module for DepthNet {
     /// `[B, 1, 128, 128] -> [B, 1]` steering.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {

@@ -55,3 +55,59 @@ pub fn init_pytorch_default(varmap: &VarMap, rng: &mut Rng) -> Result<()> {
     }
     Ok(())
 }
+
+/// Re-draws output unit `unit` of layer `prefix` with the rule of
+/// [`init_pytorch_default`]: row `unit` of `<prefix>.weight` (dim 0: output
+/// channels of a conv, outputs of a linear layer) and `<prefix>.bias[unit]`.
+pub fn redraw_unit(varmap: &VarMap, prefix: &str, unit: usize, rng: &mut Rng) -> Result<()> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+    let (Some(w), Some(b)) = (
+        data.get(&format!("{prefix}.weight")),
+        data.get(&format!("{prefix}.bias")),
+    ) else {
+        bail!("init: layer {prefix} has no weight and bias")
+    };
+    let dims = w.dims().to_vec();
+    if unit >= dims[0] || b.dims() != [dims[0]] {
+        bail!("init: unit {unit} out of range for {prefix} {dims:?}")
+    }
+    let bound = 1.0 / (fan_in(&dims) as f64).sqrt();
+    let row: usize = dims[1..].iter().product();
+    let mut wv = w.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+    for v in &mut wv[unit * row..(unit + 1) * row] {
+        *v = rng.range(-bound, bound) as f32;
+    }
+    let mut bv = b.as_tensor().to_vec1::<f32>()?;
+    bv[unit] = rng.range(-bound, bound) as f32;
+    w.set(&Tensor::from_vec(wv, dims.as_slice(), w.device())?)?;
+    b.set(&Tensor::from_vec(bv, dims[0], b.device())?)?;
+    Ok(())
+}
+
+/// Zeroes the weights of layer `prefix` that read input group `group`:
+/// columns `group * width .. (group + 1) * width` of `<prefix>.weight` seen as
+/// `[out, in * width]` (a conv's input channel: `width = k * k`; a linear
+/// layer after a flatten of `[C, H, W]`: `width = H * W`).
+pub fn zero_input_group(varmap: &VarMap, prefix: &str, group: usize, width: usize) -> Result<()> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+    let Some(w) = data.get(&format!("{prefix}.weight")) else {
+        bail!("init: layer {prefix} has no weight")
+    };
+    let dims = w.dims().to_vec();
+    let cols: usize = dims[1..].iter().product();
+    if width == 0 || !cols.is_multiple_of(width) || (group + 1) * width > cols {
+        bail!("init: input group {group} x {width} out of range for {prefix} {dims:?}")
+    }
+    let mut v = w.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+    for row in v.chunks_exact_mut(cols) {
+        row[group * width..(group + 1) * width].fill(0.0);
+    }
+    w.set(&Tensor::from_vec(v, dims.as_slice(), w.device())?)?;
+    Ok(())
+}

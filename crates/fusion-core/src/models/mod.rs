@@ -14,7 +14,7 @@ pub mod fusion;
 pub mod init;
 pub mod seg_net;
 
-pub use depth_net::{DepthNet, DepthNetConfig};
+pub use depth_net::{recycle_dead_filters, DepthNet, DepthNetConfig};
 pub use fusion::{CondActivation, FusionConfig, FusionHead, FusionMode, FusionOutput};
 pub use init::init_pytorch_default;
 pub use seg_net::{SegNet, SegNetConfig};

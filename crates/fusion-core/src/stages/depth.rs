@@ -17,7 +17,7 @@ use super::run_dir::{precheck, prepare, RunOptions};
 use crate::config::depth::DepthTrainConfig;
 use crate::data::Dataset;
 use crate::error::{Error, Result};
-use crate::models::{init_pytorch_default, DepthNet};
+use crate::models::{init_pytorch_default, recycle_dead_filters, DepthNet};
 use crate::train::epoch::{self, write_json, STREAM_INIT};
 use crate::train::images::check_image_size;
 use crate::train::{huber, split_for_training, AdamW, Images, Task, Validation, Wanted};
@@ -26,6 +26,15 @@ pub const STAGE: &str = "depth";
 pub const OUTPUT_FILE: &str = "depth.safetensors";
 /// Metadata key of the depth clip in `depth.safetensors` (metres, as text).
 pub const MAX_DEPTH_KEY: &str = "fusion.max_depth_m";
+/// Samples of the batch on which dead filters are looked for.
+const PROBE_SAMPLES: usize = 128;
+
+/// Up to [`PROBE_SAMPLES`] of `samples`, evenly strided so that every
+/// episode is represented.
+fn probe_samples(samples: &[usize]) -> Vec<usize> {
+    let step = samples.len().div_ceil(PROBE_SAMPLES).max(1);
+    samples.iter().step_by(step).copied().collect()
+}
 
 /// What a finished (or stopped) run produced.
 #[derive(Debug, Clone)]
@@ -55,6 +64,13 @@ pub fn constant_huber(c: f32, targets: &[f32]) -> f64 {
 
 struct DepthTask<'a> {
     net: &'a DepthNet,
+    varmap: &'a VarMap,
+    /// Training samples on which dead filters are looked for.
+    probe: Tensor,
+    /// Whether to recycle dead filters after each epoch.
+    recycle: bool,
+    /// Dead filters recycled so far, per conv layer.
+    recycled: [usize; 3],
     images: &'a Images,
     train: &'a [usize],
     val: &'a [usize],
@@ -70,6 +86,19 @@ impl Task for DepthTask<'_> {
         let x = self.images.depth_batch(&idx, &mut self.buf, &self.dev)?; // [B, 1, 128, 128]
         let y = self.images.steer_batch(&idx, &self.dev)?; // [B, 1]
         Ok(huber(&self.net.forward(&x)?, &y)?)
+    }
+
+    fn end_of_epoch(&mut self, rng: &mut Rng) -> Result<Option<String>> {
+        if !self.recycle {
+            return Ok(None);
+        }
+        let n = recycle_dead_filters(self.net, self.varmap, &self.probe, rng)?;
+        for (total, k) in self.recycled.iter_mut().zip(n) {
+            *total += k;
+        }
+        Ok((n.iter().sum::<usize>() > 0).then(|| {
+            format!("recycled {n:?} dead filters of conv1-3 (weights re-drawn, readers zeroed)")
+        }))
     }
 
     fn validate(&mut self) -> Result<Validation> {
@@ -146,19 +175,25 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<DepthOutcome> {
         VarBuilder::from_varmap(&varmap, DType::F32, &dev),
     )?;
     init_pytorch_default(&varmap, &mut Rng::derive(seed, STREAM_INIT))?;
+    let mut buf = Vec::new();
+    let probe = images.depth_batch(&probe_samples(&split.train), &mut buf, &dev)?;
     let mut opt = AdamW::from_varmap(&varmap, cfg.optimiser.clone())?;
     let resolved =
         serde_json::to_value(&cfg).map_err(|e| Error::Compute(format!("config to JSON: {e}")))?;
     let run = prepare(&cfg.run_dir, STAGE, &resolved, config_path, opts)?;
     let mut task = DepthTask {
         net: &net,
+        varmap: &varmap,
+        probe: probe.clone(),
+        recycle: cfg.recycle_dead_filters,
+        recycled: [0; 3],
         images: &images,
         train: &split.train,
         val: &split.val,
         batch: cfg.training.batch_size,
         baseline,
         buf: Vec::new(),
-        dev,
+        dev: dev.clone(),
     };
     let spec = run.loop_spec(
         STAGE,
@@ -178,6 +213,9 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<DepthOutcome> {
     }
     crate::train::load_weights_strict(&outcome.best_path, &varmap)?;
     let val = task.validate()?;
+    let val_probe = images.depth_batch(&probe_samples(&split.val), &mut buf, &dev)?;
+    let dead_features = net.dead_filters(&val_probe)?[2].len();
+    let live_features = cfg.model.filters[2] - dead_features;
     let out = run.write_output(
         &outcome.best_path,
         &varmap,
@@ -194,6 +232,8 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<DepthOutcome> {
             "val_samples": split.val.len(),
             "val_episodes": split.val_episodes,
             "mean_train_steer": mean,
+            "recycled_filters": task.recycled,
+            "live_features": live_features,
             "best_epoch": outcome.history.best_epoch,
             "stopped_early": outcome.history.stopped_early,
             "val": { "loss": val.loss, "metrics": val.metrics },
@@ -201,8 +241,8 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<DepthOutcome> {
         }),
     )?;
     println!(
-        "{STAGE:<6} best epoch {}: val {}",
-        outcome.history.best_epoch, val.log
+        "{STAGE:<6} best epoch {}: val {}; {live_features} of {} depth features live on validation",
+        outcome.history.best_epoch, val.log, cfg.model.filters[2]
     );
     println!("{STAGE:<6} wrote {}", out.display());
     Ok(DepthOutcome {

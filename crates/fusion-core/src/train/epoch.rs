@@ -127,6 +127,12 @@ pub trait Task {
     fn batch_loss(&mut self, batch: &[usize], rng: &mut Rng) -> Result<Tensor>;
     /// Validation of the current weights (no random draws).
     fn validate(&mut self) -> Result<Validation>;
+    /// Called after each epoch's last step, before validation; may change
+    /// the weights (not the function they compute) and draw from `rng`.
+    /// Returns a line for the log when it did something.
+    fn end_of_epoch(&mut self, _rng: &mut Rng) -> Result<Option<String>> {
+        Ok(None)
+    }
 }
 
 /// One epoch's line of `metrics.json`.
@@ -256,6 +262,9 @@ pub fn run(spec: LoopSpec<'_>, task: &mut dyn Task) -> Result<LoopOutcome> {
         }
         let train_secs = t0.elapsed().as_secs_f64();
         batch_bar.finish_and_clear();
+        if let Some(note) = task.end_of_epoch(&mut rng)? {
+            bars.println(&format!("{stage:<6} epoch {epoch:>3}: {note}"));
+        }
         let val = task.validate()?;
         let improved = best.is_none_or(|b| val.loss < b);
         if improved {
