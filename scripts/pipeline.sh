@@ -19,6 +19,13 @@ started=$(date +%s)
 
 stage() { echo; echo "== $1 ($(( $(date +%s) - started )) s) =="; }
 
+# Decoded-image caches (docs/dataset-format.md, "Decoded cache") live in each
+# dataset folder by default; the ci profile's datasets are committed
+# fixtures, so its caches go to runs/cache/ (git-ignored, kept by --force).
+if [ "$profile" = ci ] && [ -z "${FUSION_CACHE_DIR:-}" ]; then
+  export FUSION_CACHE_DIR=runs/cache
+fi
+
 if [ "$force" = --force ]; then
   # Everything this profile trains (its data too, except committed fixtures).
   rm -rf -- "runs/$profile"

@@ -23,6 +23,9 @@ fn run_with(bin: &str, config: &Path, args: &[&str]) -> Output {
         .arg(config)
         .args(args)
         .current_dir(root())
+        // Decoded caches of the committed fixtures go under target/, not
+        // into fixtures/ (which another test walks).
+        .env("FUSION_CACHE_DIR", root().join("target/test-cache"))
         .output()
         .unwrap()
 }

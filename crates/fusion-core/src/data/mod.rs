@@ -17,7 +17,9 @@
 //! - [`writer`]: [`DatasetWriter`], atomic per episode, usable from many threads.
 //! - [`reader`]: [`Dataset::open`] and sample loading.
 //! - [`remap`]: [`LabelRemap`], CARLA tags -> training classes, from TOML.
+//! - [`cache`]: every PNG of a dataset decoded once into one safetensors file.
 
+pub mod cache;
 pub mod codec;
 pub mod info;
 mod json;

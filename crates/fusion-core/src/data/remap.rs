@@ -162,6 +162,13 @@ impl LabelRemap {
         tags.iter().map(|&t| self.lut[t as usize]).collect()
     }
 
+    /// [`remap`](Self::remap) in place.
+    pub fn remap_in_place(&self, tags: &mut [u8]) {
+        for t in tags {
+            *t = self.lut[*t as usize];
+        }
+    }
+
     /// Errors unless the table is for `tags` (a dataset's tag set); `dataset`
     /// names the dataset in the message.
     pub fn ensure_tag_set(&self, tags: TagSet, dataset: &Path) -> Result<()> {

@@ -6,7 +6,6 @@
 //! training steering.
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{VarBuilder, VarMap};
@@ -15,7 +14,7 @@ use serde_json::{json, Map};
 
 use super::run_dir::{precheck, prepare, RunOptions};
 use crate::config::depth::DepthTrainConfig;
-use crate::data::Dataset;
+use crate::data::{cache::CachePolicy, Dataset};
 use crate::error::{Error, Result};
 use crate::models::{init_pytorch_default, DepthNet};
 use crate::train::epoch::{self, write_json, STREAM_INIT};
@@ -111,22 +110,25 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<DepthOutcome> {
     precheck(&cfg.run_dir, opts)?;
     let ds = Dataset::open(&cfg.train_data)?;
     check_image_size(&ds, cfg.model.image_size)?;
-    let t0 = Instant::now();
-    let images = Images::load(
+    let (images, load) = Images::load_cached(
         &ds,
         Wanted {
             rgb: false,
             labels: None,
             depth_max_m: Some(cfg.max_depth_m),
         },
+        &CachePolicy::from_env()?,
     )?;
+    for note in &load.notes {
+        println!("{STAGE:<6} note: {note}");
+    }
     let seed = cfg.training.seed;
     let split = split_for_training(&ds, &images, &cfg.training)?;
     println!(
-        "{STAGE:<6} {}: {} samples decoded in {:.1} s; {} train, {} validation (episodes {})",
+        "{STAGE:<6} {}: {} samples {}; {} train, {} validation (episodes {})",
         ds.root().display(),
         images.n,
-        t0.elapsed().as_secs_f64(),
+        load.describe(),
         split.train.len(),
         split.val.len(),
         split.val_episodes.join(",")

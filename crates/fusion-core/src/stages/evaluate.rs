@@ -26,7 +26,7 @@ use serde_json::Value;
 use crate::config::eval::{EvalConfig, Sensors};
 use crate::config::fusion::FusionTrainConfig;
 use crate::data::palette::tag_colour;
-use crate::data::{Dataset, LabelRemap, DATASET_JSON};
+use crate::data::{cache::CachePolicy, Dataset, LabelRemap, DATASET_JSON};
 use crate::error::{Error, Result};
 use crate::eval::closed_loop::{drive, summarise, DriveResult};
 use crate::eval::metrics::{huber, std_dev, Confusion};
@@ -428,18 +428,20 @@ pub fn run(config_path: &Path, show_progress: bool) -> Result<Outcome> {
         }
     }
     let (producers, _) = producers.expect("at least one model (checked by the config)");
-    // Decode each test set once and cache its features.
+    // Decode each test set once (or read its decoded cache) and cache its features.
+    let policy = CachePolicy::from_env()?;
     let started = Instant::now();
     let mut sets = Vec::new();
     for (path, ds) in datasets {
         crate::train::images::check_image_size(&ds, 128)?;
-        let images = Images::load(
+        let (images, load) = Images::load_cached(
             &ds,
             Wanted {
                 rgb: true,
                 labels: Some(&remap),
                 depth_max_m: Some(producers.max_depth_m),
             },
+            &policy,
         )?;
         let cache = extract_features(
             &producers.seg,
@@ -449,11 +451,15 @@ pub fn run(config_path: &Path, show_progress: bool) -> Result<Outcome> {
             &Device::Cpu,
         )?;
         let weather = ds.info().spec.weather;
+        for note in &load.notes {
+            println!("evaluate: note: {note}");
+        }
         if show_progress {
             eprintln!(
-                "evaluate: {} ({weather}): {} samples decoded and encoded",
+                "evaluate: {} ({weather}): {} samples {}, encoded",
                 path.display(),
-                images.n
+                images.n,
+                load.describe()
             );
         }
         sets.push(TestSet {

@@ -26,7 +26,7 @@ use serde_json::{json, Map, Value};
 use super::depth::{constant_huber, MAX_DEPTH_KEY};
 use super::run_dir::{precheck, prepare, RunOptions};
 use crate::config::fusion::FusionTrainConfig;
-use crate::data::Dataset;
+use crate::data::{cache::CachePolicy, Dataset};
 use crate::error::{Error, Result};
 use crate::models::{init_pytorch_default, DepthNet, FusionHead, SegNet};
 use crate::train::epoch::{self, write_json, STREAM_INIT};
@@ -304,16 +304,18 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
     let ds = Dataset::open(&cfg.train_data)?;
     check_image_size(&ds, cfg.seg.model.image_size)?;
     check_image_size(&ds, cfg.depth.model.image_size)?;
-    let t0 = Instant::now();
-    let images = Images::load(
+    let (images, load) = Images::load_cached(
         &ds,
         Wanted {
             rgb: true,
             labels: None,
             depth_max_m: Some(cfg.depth.max_depth_m),
         },
+        &CachePolicy::from_env()?,
     )?;
-    let decode_s = t0.elapsed().as_secs_f64();
+    for note in &load.notes {
+        println!("{STAGE:<6} note: {note}");
+    }
     let dev = Device::Cpu;
     let t1 = Instant::now();
     let cache = extract_features(
@@ -333,9 +335,10 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
         ));
     }
     println!(
-        "{STAGE:<6} {}: {} samples decoded in {decode_s:.1} s, features in {extract_s:.1} s ({:.0} samples/s); {} train, {} validation",
+        "{STAGE:<6} {}: {} samples {}, features in {extract_s:.1} s ({:.0} samples/s); {} train, {} validation",
         ds.root().display(),
         images.n,
+        load.describe(),
         images.n as f64 / extract_s.max(1e-9),
         split.train.len(),
         split.val.len(),

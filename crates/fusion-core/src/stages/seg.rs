@@ -4,7 +4,6 @@
 //! and reports per-class IoU and mIoU on the validation episodes.
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::{VarBuilder, VarMap};
@@ -13,7 +12,7 @@ use serde_json::{json, Map, Value};
 
 use super::run_dir::{precheck, prepare, RunOptions};
 use crate::config::seg::SegTrainConfig;
-use crate::data::{Dataset, LabelRemap};
+use crate::data::{cache::CachePolicy, Dataset, LabelRemap};
 use crate::error::{Error, Result};
 use crate::models::{init_pytorch_default, SegNet};
 use crate::train::epoch::{self, write_json, STREAM_INIT};
@@ -143,22 +142,25 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<SegOutcome> {
     }
     let ds = Dataset::open(&cfg.train_data)?;
     check_image_size(&ds, cfg.model.image_size)?;
-    let t0 = Instant::now();
-    let images = Images::load(
+    let (images, load) = Images::load_cached(
         &ds,
         Wanted {
             rgb: true,
             labels: Some(&remap),
             depth_max_m: None,
         },
+        &CachePolicy::from_env()?,
     )?;
+    for note in &load.notes {
+        println!("{STAGE:<6} note: {note}");
+    }
     let seed = cfg.training.seed;
     let split = split_for_training(&ds, &images, &cfg.training)?;
     println!(
-        "{STAGE:<6} {}: {} samples decoded in {:.1} s; {} train, {} validation (episodes {})",
+        "{STAGE:<6} {}: {} samples {}; {} train, {} validation (episodes {})",
         ds.root().display(),
         images.n,
-        t0.elapsed().as_secs_f64(),
+        load.describe(),
         split.train.len(),
         split.val.len(),
         split.val_episodes.join(",")

@@ -13,12 +13,18 @@
 //! A blank sensor (the paper's failed sensor) is all zeros in the net's input
 //! space: RGB 0 and depth 0.
 //!
-//! PNGs are decoded in parallel with rayon; the first bad image stops the
-//! load with its error (naming the file).
+//! [`Images::load_cached`] (what the stages use) reads the dataset's decoded
+//! cache (`data::cache`), building it from the PNGs on first use;
+//! [`Images::load`] always decodes the PNGs. Both give the same bits. PNGs
+//! are decoded in parallel with rayon; the first bad image stops the load
+//! with its error (naming the file).
+
+use std::path::PathBuf;
+use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use rayon::prelude::*;
 
+use crate::data::cache::{self, CachePolicy, Decoded, Lookup, Parts};
 use crate::data::{Dataset, LabelRemap};
 use crate::error::{Error, Result};
 
@@ -65,13 +71,8 @@ pub fn check_image_size(ds: &Dataset, side: usize) -> Result<()> {
 
 /// Interleaved RGB (`HWC`) to planar (`CHW`), the layout the nets read.
 pub fn hwc_to_chw(hwc: &[u8]) -> Vec<u8> {
-    let px = hwc.len() / 3;
     let mut chw = vec![0u8; hwc.len()];
-    for (p, rgb) in hwc.chunks_exact(3).enumerate() {
-        chw[p] = rgb[0];
-        chw[px + p] = rgb[1];
-        chw[2 * px + p] = rgb[2];
-    }
+    cache::hwc_to_chw_into(hwc, &mut chw);
     chw
 }
 
@@ -81,74 +82,208 @@ pub fn scale_depth(metres: &[f32], max_m: f32) -> Vec<f32> {
     metres.iter().map(|m| m.clamp(0.0, max_m) / max_m).collect()
 }
 
-impl Images {
-    /// Decodes every sample of `ds` (in `Dataset::samples` order).
-    pub fn load(ds: &Dataset, wanted: Wanted<'_>) -> Result<Images> {
-        let c = ds.camera();
-        let side = c.width as usize;
-        if c.height as usize != side {
-            return Err(Error::field(
-                ds.root().join(crate::data::DATASET_JSON),
-                None,
-                "camera",
-                format!("images must be square, found {}x{}", c.width, c.height),
-            ));
+/// [`scale_depth`] in place.
+pub fn scale_depth_in_place(depth: &mut [f32], max_m: f32) {
+    for m in depth {
+        *m = m.clamp(0.0, max_m) / max_m;
+    }
+}
+
+impl Wanted<'_> {
+    fn parts(&self) -> Parts {
+        Parts {
+            rgb: self.rgb,
+            semantic: self.labels.is_some(),
+            depth: self.depth_max_m.is_some(),
         }
+    }
+}
+
+/// Where [`Images::load_cached`] got the pixels from.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Source {
+    /// Read from this valid cache file.
+    Cache(PathBuf),
+    /// Decoded from the PNGs, and this cache file written.
+    Built(PathBuf),
+    /// Decoded from the PNGs, no cache written (off, racy or not writable).
+    Decoded,
+}
+
+/// How a dataset was loaded: for the stages' log line.
+#[derive(Debug, Clone)]
+pub struct DataLoad {
+    pub source: Source,
+    /// Wall time of the whole load (fingerprint, read or decode, write).
+    pub seconds: f64,
+    /// One-line notes: a stale or damaged cache rebuilt, a cache not written.
+    pub notes: Vec<String>,
+}
+
+impl DataLoad {
+    /// `loaded from <cache> in 0.1 s` / `decoded in 2.0 s (cached in <cache>)`.
+    pub fn describe(&self) -> String {
+        let s = self.seconds;
+        match &self.source {
+            Source::Cache(p) => format!("loaded from {} in {s:.2} s", p.display()),
+            Source::Built(p) => format!("decoded in {s:.1} s (cached in {})", p.display()),
+            Source::Decoded => format!("decoded in {s:.1} s"),
+        }
+    }
+}
+
+fn square_side(ds: &Dataset) -> Result<usize> {
+    let c = ds.camera();
+    if c.height != c.width {
+        return Err(Error::field(
+            ds.root().join(crate::data::DATASET_JSON),
+            None,
+            "camera",
+            format!("images must be square, found {}x{}", c.width, c.height),
+        ));
+    }
+    Ok(c.width as usize)
+}
+
+impl Images {
+    /// Decodes every sample of `ds` (in `Dataset::samples` order) from its
+    /// PNGs, only the kinds `wanted`.
+    pub fn load(ds: &Dataset, wanted: Wanted<'_>) -> Result<Images> {
+        square_side(ds)?;
         if let Some(remap) = wanted.labels {
             remap.ensure_tag_set(ds.tag_set(), ds.root())?;
         }
-        let px = side * side;
-        let ids: Vec<_> = ds.samples().collect();
-        struct One {
-            rgb: Vec<u8>,
-            labels: Vec<u8>,
-            depth: Vec<f32>,
+        Images::from_decoded(ds, cache::decode(ds, wanted.parts())?, wanted)
+    }
+
+    /// Like [`load`](Self::load), through the decoded cache of `policy`: a
+    /// valid cache is read (only the kinds `wanted`); a missing, stale or
+    /// damaged one is rebuilt from the PNGs (all kinds, so that every stage
+    /// can use it) and written atomically. Where no cache can be written
+    /// (read-only folder, files changed in the last seconds) it decodes just
+    /// the kinds wanted and says why in [`DataLoad::notes`]. Bad PNGs are
+    /// errors as with `load`.
+    pub fn load_cached(
+        ds: &Dataset,
+        wanted: Wanted<'_>,
+        policy: &CachePolicy,
+    ) -> Result<(Images, DataLoad)> {
+        let t0 = Instant::now();
+        square_side(ds)?;
+        if let Some(remap) = wanted.labels {
+            remap.ensure_tag_set(ds.tag_set(), ds.root())?;
         }
-        let decoded: Vec<Result<One>> = ids
-            .par_iter()
-            .map(|s| {
-                let rgb = if wanted.rgb {
-                    hwc_to_chw(&ds.load_rgb(s.episode, s.index)?)
-                } else {
-                    Vec::new()
-                };
-                let labels = match wanted.labels {
-                    Some(remap) => remap.remap(&ds.load_semantic(s.episode, s.index)?),
-                    None => Vec::new(),
-                };
-                let depth = match wanted.depth_max_m {
-                    Some(max) => scale_depth(&ds.load_depth(s.episode, s.index)?, max),
-                    None => Vec::new(),
-                };
-                Ok(One { rgb, labels, depth })
-            })
-            .collect();
-        let n = ids.len();
-        let mut out = Images {
+        let mut notes = Vec::new();
+        let done = |images: Images, source: Source, notes: Vec<String>| {
+            let seconds = t0.elapsed().as_secs_f64();
+            Ok((
+                images,
+                DataLoad {
+                    source,
+                    seconds,
+                    notes,
+                },
+            ))
+        };
+        let decode_only = |notes| -> Result<(Images, DataLoad)> {
+            let images = Images::from_decoded(ds, cache::decode(ds, wanted.parts())?, wanted)?;
+            done(images, Source::Decoded, notes)
+        };
+        let Some(path) = policy.path_for(ds) else {
+            return decode_only(notes);
+        };
+        let fp = cache::fingerprint(ds)?;
+        match cache::read(&path, ds, &fp, wanted.parts()) {
+            Ok(Lookup::Hit(d)) => {
+                let images = Images::from_decoded(ds, d, wanted)?;
+                return done(images, Source::Cache(path), notes);
+            }
+            Ok(Lookup::Missing) => {}
+            Ok(Lookup::Stale(why)) => {
+                notes.push(format!("{}: stale ({why}); rebuilding it", path.display()))
+            }
+            Err(e) => notes.push(format!("{e}; rebuilding it")),
+        }
+        if fp.racy {
+            notes.push(format!(
+                "{}: files changed less than {} s ago; decoding without caching",
+                ds.root().display(),
+                cache::RACY_S
+            ));
+            return decode_only(notes);
+        }
+        if let Err(e) = path.parent().map_or(Ok(()), cache::writable) {
+            notes.push(format!(
+                "{e}; cannot write the decoded cache, decoding the PNGs (set {} to a writable folder)",
+                cache::ENV_CACHE_DIR
+            ));
+            return decode_only(notes);
+        }
+        let all = cache::decode(ds, Parts::ALL)?;
+        let source = match cache::write(&path, ds, &fp, &all) {
+            Ok(()) => Source::Built(path),
+            Err(e) => {
+                notes.push(format!("{e}; decoded cache not written"));
+                Source::Decoded
+            }
+        };
+        done(Images::from_decoded(ds, all, wanted)?, source, notes)
+    }
+
+    /// The stage's view of decoded images: RGB moved as is, tags remapped
+    /// and depth clipped and scaled in place (the same arithmetic as
+    /// [`scale_depth`]); kinds not `wanted` are dropped.
+    pub fn from_decoded(ds: &Dataset, d: Decoded, wanted: Wanted<'_>) -> Result<Images> {
+        let side = square_side(ds)?;
+        let px = side * side;
+        let n = ds.len();
+        let bad = || Error::Compute("decoded images do not match the dataset".into());
+        if d.n != n || d.width != side || d.height != side {
+            return Err(bad());
+        }
+        let rgb = if wanted.rgb { d.rgb } else { Vec::new() };
+        let labels = match wanted.labels {
+            Some(remap) => {
+                let mut tags = d.semantic;
+                remap.remap_in_place(&mut tags);
+                tags
+            }
+            None => Vec::new(),
+        };
+        let depth = match wanted.depth_max_m {
+            Some(max) => {
+                let mut depth = d.depth_m;
+                scale_depth_in_place(&mut depth, max);
+                depth
+            }
+            None => Vec::new(),
+        };
+        let lens = [
+            (wanted.rgb, rgb.len(), 3 * px),
+            (wanted.labels.is_some(), labels.len(), px),
+            (wanted.depth_max_m.is_some(), depth.len(), px),
+        ];
+        if lens.iter().any(|&(on, len, per)| on && len != n * per) {
+            return Err(bad());
+        }
+        let mut steer = Vec::with_capacity(n);
+        let mut episode = Vec::with_capacity(n);
+        for s in ds.samples() {
+            let m = ds
+                .measurement(s)
+                .ok_or_else(|| Error::invalid(ds.root(), "sample without a measurement"))?;
+            steer.push(m.steer);
+            episode.push(s.episode);
+        }
+        Ok(Images {
             side,
             n,
-            rgb: Vec::with_capacity(if wanted.rgb { n * 3 * px } else { 0 }),
-            labels: Vec::with_capacity(if wanted.labels.is_some() { n * px } else { 0 }),
-            depth: Vec::with_capacity(if wanted.depth_max_m.is_some() {
-                n * px
-            } else {
-                0
-            }),
-            steer: Vec::with_capacity(n),
-            episode: Vec::with_capacity(n),
-        };
-        for (s, one) in ids.iter().zip(decoded) {
-            let one = one?;
-            out.rgb.extend_from_slice(&one.rgb);
-            out.labels.extend_from_slice(&one.labels);
-            out.depth.extend_from_slice(&one.depth);
-            let m = ds
-                .measurement(*s)
-                .ok_or_else(|| Error::invalid(ds.root(), "sample without a measurement"))?;
-            out.steer.push(m.steer);
-            out.episode.push(s.episode);
-        }
-        Ok(out)
+            rgb,
+            labels,
+            depth,
+            steer,
+            episode,
+        })
     }
 
     /// One simulator frame, preprocessed exactly as a decoded dataset sample

@@ -1,6 +1,6 @@
 //! Safetensors files with metadata, written atomically.
 //!
-//! [`write_atomic`] writes `<path>.<pid>.tmp` in the target's folder, fsyncs it,
+//! [`write_atomic_with`] writes `<path>.<pid>.<n>.tmp` in the target's folder, fsyncs it,
 //! renames it over `path` and fsyncs the folder, so a reader sees the old file or
 //! the new one, never half of one. Tensors are stored little-endian, f32 / f64 /
 //! u32 / u8; names are kept as given (a `BTreeMap` orders the header).
@@ -25,6 +25,21 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
 
 /// Writes `bytes` to `path` atomically (temp file in the same folder, fsync, rename).
 pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    write_atomic_with(path, |w| w.write_all(bytes))
+}
+
+/// Distinguishes the temp files of concurrent writers within one process.
+static TMP_COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// Writes `path` atomically with the bytes `write` produces (streamed through
+/// a buffered temp file `<name>.<pid>.<n>.tmp` in the same folder, fsynced,
+/// then renamed over `path`). Any number of writers, in threads or processes,
+/// may race on one `path`: each has its own temp file and the last rename
+/// wins, so a reader sees one complete file. On error the temp file is removed.
+pub fn write_atomic_with(
+    path: &Path,
+    write: impl FnOnce(&mut dyn Write) -> std::io::Result<()>,
+) -> Result<()> {
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => PathBuf::from("."),
@@ -34,11 +49,14 @@ pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         msg: "not a file path".into(),
     })?;
     let mut tmp_name = name.to_os_string();
-    tmp_name.push(format!(".{}.tmp", std::process::id()));
+    let n = TMP_COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    tmp_name.push(format!(".{}.{n}.tmp", std::process::id()));
     let tmp = dir.join(tmp_name);
     let result = (|| {
-        let mut f = File::create(&tmp).map_err(io_err(&tmp))?;
-        f.write_all(bytes).map_err(io_err(&tmp))?;
+        let f = File::create(&tmp).map_err(io_err(&tmp))?;
+        let mut w = std::io::BufWriter::with_capacity(1 << 20, f);
+        write(&mut w).map_err(io_err(&tmp))?;
+        let f = w.into_inner().map_err(|e| io_err(&tmp)(e.into_error()))?;
         f.sync_all().map_err(io_err(&tmp))?;
         drop(f);
         std::fs::rename(&tmp, path).map_err(io_err(path))?;
@@ -125,7 +143,7 @@ pub fn to_bytes(
 /// serialises the metadata `HashMap` in its per-process random order, so two
 /// runs writing the same tensors and metadata would give different bytes; the
 /// sorted header (same length: same keys and values) makes files reproducible.
-fn sort_header(bytes: &mut [u8]) -> Result<()> {
+pub(crate) fn sort_header(bytes: &mut [u8]) -> Result<()> {
     let bad = |msg: &str| TrainError::Mismatch(format!("safetensors header: {msg}"));
     let mut len8 = [0u8; 8];
     len8.copy_from_slice(bytes.get(..8).ok_or_else(|| bad("too short"))?);

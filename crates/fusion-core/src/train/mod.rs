@@ -34,5 +34,5 @@ pub use checkpoint::{
 pub use epoch::{LoopConfig, LoopHistory, Task, Validation};
 pub use error::TrainError;
 pub use failure::{FailureConfig, FailureInjector, RgbFailureKind, SensorCondition};
-pub use images::{split_by_episode, split_for_training, Images, Split, Wanted};
+pub use images::{split_by_episode, split_for_training, DataLoad, Images, Source, Split, Wanted};
 pub use loss::{huber, pixel_cross_entropy};
