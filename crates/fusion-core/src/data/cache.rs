@@ -9,7 +9,7 @@
 //!   semantic u8  [n, h, w]      raw CARLA tag ids (checked < tag count), before any remap
 //!   depth_m  f32 [n, h, w]      metres, exactly as decoded (codec::decode_depth), before any clip
 //!   metadata fusion.cache.version, fusion.cache.fingerprint,
-//!            fusion.cache.sha256.<tensor> (per tensor), fusion.cache.dataset
+//!            fusion.cache.crc32.<tensor> (per tensor), fusion.cache.dataset
 //! ```
 //!
 //! What is stored is what the decoder returns, before any stage-specific
@@ -25,14 +25,15 @@
 //! changed frame list changes a measurements file. Files changed less than
 //! [`RACY_S`] seconds before the fingerprint is taken could still change
 //! within the same timestamp tick, so such a dataset is decoded but not
-//! cached (git's "racy clean" rule). Each tensor's bytes carry a sha256
-//! (over 4 MiB chunk digests, so that it is computed on all cores) checked on
-//! every read, so a damaged or truncated file is detected, reported in one
-//! line and rebuilt.
+//! cached (git's "racy clean" rule). Each tensor's bytes carry a CRC-32
+//! (`crc32fast`, already in the tree through `png`; SIMD, ~10x faster than
+//! sha256 here), checked on every read as the bytes stream in, so a damaged
+//! or truncated file is detected, reported in one line and rebuilt. It
+//! guards against damage, not against deliberate tampering.
 
 use std::collections::HashMap;
 use std::fs::File;
-use std::io::{Read, Seek, SeekFrom};
+use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, SystemTime};
 
@@ -59,7 +60,7 @@ pub const ENV_CACHE: &str = "FUSION_CACHE";
 pub const ENV_CACHE_DIR: &str = "FUSION_CACHE_DIR";
 /// Files changed this recently when the fingerprint is taken are not cached.
 pub const RACY_S: u64 = 2;
-/// Chunk size of the per-tensor checksum.
+/// Chunk size of checksums and of streamed reads.
 const CHUNK: usize = 4 << 20;
 /// Largest header accepted (a cache header is a few hundred bytes).
 const MAX_HEADER: usize = 1 << 20;
@@ -67,7 +68,7 @@ const MAX_HEADER: usize = 1 << 20;
 const KEY_VERSION: &str = "fusion.cache.version";
 const KEY_FINGERPRINT: &str = "fusion.cache.fingerprint";
 const KEY_DATASET: &str = "fusion.cache.dataset";
-const KEY_SHA: &str = "fusion.cache.sha256.";
+const KEY_CRC: &str = "fusion.cache.crc32.";
 
 /// Tensor names of the cache file.
 pub const RGB: &str = "rgb";
@@ -304,19 +305,22 @@ fn hex(bytes: &[u8]) -> String {
     bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// sha256 over the sha256 of each 4 MiB chunk of `bytes` (chunks hashed in
-/// parallel) and the total length.
+/// CRC-32 of `bytes` as 8 hex digits, computed over 4 MiB chunks in
+/// parallel and combined in order.
 pub fn checksum(bytes: &[u8]) -> String {
-    let chunks: Vec<[u8; 32]> = bytes
+    let parts: Vec<crc32fast::Hasher> = bytes
         .par_chunks(CHUNK)
-        .map(|c| Sha256::digest(c).into())
+        .map(|c| {
+            let mut h = crc32fast::Hasher::new();
+            h.update(c);
+            h
+        })
         .collect();
-    let mut h = Sha256::new();
-    h.update((bytes.len() as u64).to_le_bytes());
-    for c in &chunks {
-        h.update(c);
+    let mut h = crc32fast::Hasher::new();
+    for p in &parts {
+        h.combine(p);
     }
-    hex(&h.finalize())
+    format!("{:08x}", h.finalize())
 }
 
 fn f32_bytes(v: &[f32]) -> Vec<u8> {
@@ -326,18 +330,6 @@ fn f32_bytes(v: &[f32]) -> Vec<u8> {
         .for_each(|(o, f)| {
             for (o, f) in o.chunks_exact_mut(4).zip(f) {
                 o.copy_from_slice(&f.to_le_bytes());
-            }
-        });
-    out
-}
-
-fn f32_from_bytes(b: &[u8]) -> Vec<f32> {
-    let mut out = vec![0f32; b.len() / 4];
-    out.par_chunks_mut(4096)
-        .zip(b.par_chunks(4 * 4096))
-        .for_each(|(o, b)| {
-            for (o, b) in o.iter_mut().zip(b.chunks_exact(4)) {
-                *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
             }
         });
     out
@@ -373,7 +365,7 @@ pub fn write(path: &Path, ds: &Dataset, fp: &Fingerprint, d: &Decoded) -> Result
     let mut infos = Vec::new();
     let mut offset = 0;
     for ((name, dtype, shape), bytes) in shapes(d.n, d.width, d.height).into_iter().zip(data) {
-        md.insert(format!("{KEY_SHA}{name}"), checksum(bytes));
+        md.insert(format!("{KEY_CRC}{name}"), checksum(bytes));
         infos.push((
             name.to_string(),
             TensorInfo {
@@ -483,6 +475,7 @@ pub fn read(path: &Path, ds: &Dataset, fp: &Fingerprint, parts: Parts) -> Result
         depth_m: Vec::new(),
     };
     let wanted = [parts.rgb, parts.semantic, parts.depth];
+    let mut jobs = Vec::new();
     for ((name, dtype, shape), want) in shapes(n_samples, w, h).into_iter().zip(wanted) {
         let field = format!("tensor {name}");
         let info = metadata
@@ -497,32 +490,111 @@ pub fn read(path: &Path, ds: &Dataset, fp: &Fingerprint, parts: Parts) -> Result
                 ),
             ));
         }
-        if !want {
-            continue;
+        let key = format!("{KEY_CRC}{name}");
+        let crc = get(&key).ok_or_else(|| corrupt(&key, "missing".into()))?;
+        if want {
+            let (start, end) = info.data_offsets;
+            jobs.push((name, 8 + n + start as u64, end - start, crc.to_string()));
         }
-        let (start, end) = info.data_offsets;
-        let mut bytes = vec![0u8; end - start];
-        f.seek(SeekFrom::Start(8 + n + start as u64))
-            .and_then(|_| f.read_exact(&mut bytes))
-            .map_err(io(path))?;
-        let key = format!("{KEY_SHA}{name}");
-        match get(&key) {
-            Some(sum) if sum == checksum(&bytes) => {}
-            Some(_) => {
-                return Err(corrupt(
-                    &field,
-                    "checksum mismatch: the file is damaged".into(),
-                ))
+    }
+    // Every tensor in pieces, read and checked on all cores.
+    let f = &f;
+    for (name, offset, len, crc) in jobs {
+        let data = if name == DEPTH_M {
+            let mut v = vec![0f32; len / 4];
+            let hashers = v
+                .par_chunks_mut(PIECE / 4)
+                .enumerate()
+                .map(|(i, o)| {
+                    let mut h = crc32fast::Hasher::new();
+                    let mut buf = vec![0u8; CHUNK.min(o.len() * 4)];
+                    let mut at = offset + (i * PIECE) as u64;
+                    for o in o.chunks_mut(CHUNK / 4) {
+                        let b = &mut buf[..o.len() * 4];
+                        read_exact_at(f, b, at).map_err(io(path))?;
+                        at += b.len() as u64;
+                        h.update(b);
+                        for (o, b) in o.iter_mut().zip(b.chunks_exact(4)) {
+                            *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                        }
+                    }
+                    Ok(h)
+                })
+                .collect::<Result<Vec<_>>>()?;
+            check_crc(path, name, &hashers, &crc)?;
+            Data::F32(v)
+        } else {
+            let mut v = vec![0u8; len];
+            let hashers = v
+                .par_chunks_mut(PIECE)
+                .enumerate()
+                .map(|(i, o)| {
+                    read_exact_at(f, o, offset + (i * PIECE) as u64).map_err(io(path))?;
+                    let mut h = crc32fast::Hasher::new();
+                    h.update(o);
+                    Ok(h)
+                })
+                .collect::<Result<Vec<_>>>()?;
+            check_crc(path, name, &hashers, &crc)?;
+            Data::U8(v)
+        };
+        match (name, data) {
+            (RGB, Data::U8(v)) => out.rgb = v,
+            (SEMANTIC, Data::U8(v)) => out.semantic = v,
+            (_, Data::F32(v)) => out.depth_m = v,
+            (name, Data::U8(_)) => {
+                return Err(Error::Compute(format!("decoded cache: tensor {name}")))
             }
-            None => return Err(corrupt(&key, "missing".into())),
-        }
-        match name {
-            RGB => out.rgb = bytes,
-            SEMANTIC => out.semantic = bytes,
-            _ => out.depth_m = f32_from_bytes(&bytes),
         }
     }
     Ok(Lookup::Hit(out))
+}
+
+/// Size of the pieces a tensor is read in, in parallel.
+const PIECE: usize = 16 << 20;
+
+enum Data {
+    U8(Vec<u8>),
+    F32(Vec<f32>),
+}
+
+/// Errors unless the pieces' CRC-32s, combined in order, give `crc`.
+fn check_crc(path: &Path, name: &str, pieces: &[crc32fast::Hasher], crc: &str) -> Result<()> {
+    let mut h = crc32fast::Hasher::new();
+    for p in pieces {
+        h.combine(p);
+    }
+    if format!("{:08x}", h.finalize()) != crc {
+        return Err(Error::field(
+            path,
+            None,
+            format!("tensor {name}"),
+            "checksum mismatch: the file is damaged",
+        ));
+    }
+    Ok(())
+}
+
+/// Fills `buf` from `f` at byte `offset`, without moving a shared cursor
+/// (so threads can read one file at once).
+#[cfg(unix)]
+fn read_exact_at(f: &File, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
+    std::os::unix::fs::FileExt::read_exact_at(f, buf, offset)
+}
+
+#[cfg(windows)]
+fn read_exact_at(f: &File, mut buf: &mut [u8], mut offset: u64) -> std::io::Result<()> {
+    use std::os::windows::fs::FileExt;
+    while !buf.is_empty() {
+        match f.seek_read(buf, offset)? {
+            0 => return Err(std::io::ErrorKind::UnexpectedEof.into()),
+            k => {
+                buf = &mut buf[k..];
+                offset += k as u64;
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Whether a file can be created in `dir` (creating `dir` if needed): tried
