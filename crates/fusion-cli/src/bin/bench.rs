@@ -50,6 +50,19 @@ struct Args {
     /// Only export (with --export-dir), measure nothing.
     #[arg(long)]
     export_only: bool,
+    /// Instead: time one epoch of each stage on this dataset folder, data
+    /// loading included (PNG decode vs decoded cache; docs/performance.md).
+    #[arg(long, value_name = "DATASET")]
+    epoch_data: Option<PathBuf>,
+    /// Epoch mode: training batch size.
+    #[arg(long, default_value_t = 32)]
+    epoch_batch: usize,
+    /// Epoch mode: timed training steps per stage, scaled to the epoch (0 = the whole epoch).
+    #[arg(long, default_value_t = 0)]
+    epoch_steps: usize,
+    /// Epoch mode: label remap table.
+    #[arg(long, default_value = "configs/labels/carla-0.8.toml")]
+    epoch_labels: PathBuf,
 }
 
 fn options(a: &Args) -> Result<BenchOptions> {
@@ -86,6 +99,24 @@ fn run() -> Result<()> {
     }
     let args = Args::parse();
     let opts = options(&args)?;
+    if let Some(data) = &args.epoch_data {
+        let report = bench::epoch::run(&bench::epoch::EpochOptions {
+            data: data.clone(),
+            labels: args.epoch_labels.clone(),
+            max_depth_m: 50.0,
+            batch: args.epoch_batch,
+            extract_batch: 64,
+            steps: args.epoch_steps,
+            seed: opts.seed,
+            kernels: opts.kernels[0],
+            cache_dir: None,
+        })?;
+        print!("{}", report.table());
+        if let Some(path) = &args.json {
+            bench::epoch::write_json(&report, path)?;
+        }
+        return Ok(());
+    }
     if let Some(dir) = &args.export_dir {
         bench::export::export(dir, opts.seed)
             .with_context(|| format!("exporting to {}", dir.display()))?;

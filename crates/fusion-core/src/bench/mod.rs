@@ -22,6 +22,7 @@
 //! thread count with those variables set and [`WORKER_ENV`] holding the options
 //! as JSON; the worker measures and writes its JSON to a file named in them.
 
+pub mod epoch;
 pub mod export;
 pub mod report;
 pub mod timing;
@@ -48,6 +49,8 @@ pub enum BenchError {
     Candle(#[from] candle_core::Error),
     #[error(transparent)]
     Train(#[from] crate::train::TrainError),
+    #[error(transparent)]
+    Data(#[from] crate::error::Error),
     #[error("{}: {source}", path.display())]
     Io {
         path: PathBuf,
