@@ -341,6 +341,53 @@ fn same_config_same_weights() {
     assert!(files[0] == files[1], "same config, different weights");
 }
 
+/// depth-train and seg-train with the decoded cache off, then building it,
+/// then reading it: the same weight bytes every time, and the log says which.
+#[test]
+fn the_decoded_cache_changes_no_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("train");
+    write_dataset(&data, Weather::ClearNoon, 3, 6, 9);
+    // Files changed in the last 2 s are never cached (racy timestamps).
+    std::thread::sleep(std::time::Duration::from_millis(2300));
+    for (bin, toml, file) in [
+        (
+            DEPTH,
+            depth_toml as fn(&Path, &Path, u64) -> String,
+            "depth.safetensors",
+        ),
+        (SEG, seg_toml, "seg.safetensors"),
+    ] {
+        let _ = fs::remove_dir_all(data.join(".cache"));
+        let run_dir = dir.path().join("run");
+        let cfg = write(&dir.path().join("c.toml"), &toml(&data, &run_dir, 1));
+        let mut files = Vec::new();
+        for (cache, says) in [
+            ("off", "samples decoded in"),
+            ("on", "(cached in"),
+            ("on", "samples loaded from"),
+        ] {
+            let out = std::process::Command::new(bin)
+                .args(["--config", &cfg])
+                .env("FUSION_CACHE", cache)
+                .env_remove("FUSION_CACHE_DIR")
+                .output()
+                .unwrap();
+            ok(&out);
+            let stdout = String::from_utf8_lossy(&out.stdout);
+            assert!(stdout.contains(says), "{says:?} not in {stdout}");
+            assert!(!stdout.contains("note:"), "{stdout}");
+            files.push(fs::read(run_dir.join(file)).unwrap());
+            fs::remove_dir_all(&run_dir).unwrap();
+        }
+        assert!(data.join(".cache/decoded.safetensors").is_file());
+        assert!(
+            files[0] == files[1] && files[1] == files[2],
+            "{file} differs"
+        );
+    }
+}
+
 // ---- bad input: one line naming file and field, exit 1, nothing written ----
 
 /// Runs `bin` on config text `toml` and checks the refusal.

@@ -407,7 +407,18 @@ fn concurrent_writers_never_expose_a_partial_file() {
         stop.store(true, std::sync::atomic::Ordering::Relaxed);
         assert!(reader.join().unwrap() > 0);
     });
-    // No temp file is left behind.
+    // No temp file is left behind; one of a killed writer (a pid that does
+    // not run) is removed by the next write, a live one's is kept.
+    if cfg!(target_os = "linux") {
+        let dead = path.with_file_name(format!("{CACHE_FILE}.4294967.0.tmp"));
+        let live = path.with_file_name(format!("{CACHE_FILE}.1.0.tmp"));
+        std::fs::write(&dead, b"half").unwrap();
+        std::fs::write(&live, b"half").unwrap();
+        cache::write(&path, &ds, &fp, &decoded).unwrap();
+        assert!(!dead.exists());
+        assert!(live.exists());
+        std::fs::remove_file(&live).unwrap();
+    }
     let names: Vec<String> = std::fs::read_dir(path.parent().unwrap())
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())

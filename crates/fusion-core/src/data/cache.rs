@@ -356,6 +356,7 @@ pub fn write(path: &Path, ds: &Dataset, fp: &Fingerprint, d: &Decoded) -> Result
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(io(dir))?;
     }
+    remove_stale_temp_files(path);
     let depth = f32_bytes(&d.depth_m);
     let data: [&[u8]; 3] = [&d.rgb, &d.semantic, &depth];
     let mut md = HashMap::new();
@@ -391,6 +392,37 @@ pub fn write(path: &Path, ds: &Dataset, fp: &Fingerprint, d: &Decoded) -> Result
         }
         Ok(())
     })?)
+}
+
+/// Removes `<file>.<pid>.<n>.tmp` files beside `path` left by writers that
+/// were killed (their process no longer runs: Linux's `/proc/<pid>`; a
+/// no-op elsewhere). Best effort.
+fn remove_stale_temp_files(path: &Path) {
+    if !cfg!(target_os = "linux") {
+        return;
+    }
+    let (Some(dir), Some(name)) = (path.parent(), path.file_name()) else {
+        return;
+    };
+    let prefix = format!("{}.", name.to_string_lossy());
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let file = e.file_name().to_string_lossy().into_owned();
+        let Some(rest) = file
+            .strip_prefix(&prefix)
+            .and_then(|r| r.strip_suffix(".tmp"))
+        else {
+            continue;
+        };
+        let Some(Ok(pid)) = rest.split('.').next().map(str::parse::<u32>) else {
+            continue;
+        };
+        if pid != std::process::id() && !Path::new("/proc").join(pid.to_string()).exists() {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
 }
 
 /// What [`read`] found.
