@@ -386,6 +386,15 @@ fn the_decoded_cache_changes_no_bit() {
             "{file} differs"
         );
     }
+    let run_dir = dir.path().join("run");
+    let cfg = write(&dir.path().join("c.toml"), &depth_toml(&data, &run_dir, 1));
+    let out = std::process::Command::new(DEPTH)
+        .args(["--config", &cfg])
+        .env("FUSION_CACHE", "maybe")
+        .output()
+        .unwrap();
+    assert_one_line_error(&out, &["$FUSION_CACHE", "\"maybe\": expected on or off"]);
+    assert!(!run_dir.exists());
 }
 
 // ---- bad input: one line naming file and field, exit 1, nothing written ----

@@ -95,9 +95,10 @@ impl CachePolicy {
             None | Some("") | Some("on") | Some("1") => {}
             Some("off") | Some("0") => return Ok(CachePolicy::Off),
             Some(other) => {
-                return Err(Error::Compute(format!(
-                    "environment variable {ENV_CACHE}={other:?}: expected on or off"
-                )))
+                return Err(Error::invalid(
+                    format!("${ENV_CACHE}"),
+                    format!("{other:?}: expected on or off (environment variable)"),
+                ))
             }
         }
         Ok(match std::env::var_os(ENV_CACHE_DIR) {
