@@ -6,7 +6,7 @@ use std::process::{Command, Output};
 
 use fusion_core::data::Dataset;
 use fusion_sim::expert::NoiseConfig;
-use fusion_sim::{record_expert, Rng, SimConfig, Simulator};
+use fusion_sim::{record_expert, Rng, SimConfig, Simulator, Weather};
 
 const TINY: &str = r#"
 seed = 5
@@ -161,6 +161,51 @@ fn same_config_gives_byte_identical_datasets_that_replay_and_label_turns() {
             fusion_sim::track::Turn::Left => assert!(peak < -0.1, "left turn, peak steer {peak}"),
         }
     }
+}
+
+#[test]
+fn fusion_training_set_is_a_second_training_set_in_other_towns() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("out");
+    let text = TINY.replace(
+        "frames_per_episode = 8\n",
+        "frames_per_episode = 8\nfusion_episodes = 3\n",
+    );
+    let cfg = write_config(tmp.path(), "fusion.toml", &text, &out);
+    let run = datagen(&["--config", cfg.to_str().unwrap()]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let towns = |dir: &str| -> Vec<u64> {
+        let ds = Dataset::open(out.join(dir)).unwrap();
+        assert_eq!(ds.info().spec.weather, Weather::ClearNoon, "{dir}");
+        assert!(ds.episodes().iter().all(|ep| ep.len() == 8), "{dir}");
+        ds.info()
+            .episodes
+            .iter()
+            .map(|e| e.scenario.as_ref().unwrap().start.world_seed)
+            .collect()
+    };
+    let (train, fusion) = (towns("train"), towns("train-fusion"));
+    assert_eq!((train.len(), fusion.len()), (2, 3));
+    assert!(
+        fusion.iter().all(|t| !train.contains(t)),
+        "train-fusion shares a town with train: {train:?} {fusion:?}"
+    );
+    // The training set's episodes are those written without the key
+    // (dataset.json differs: it records the config).
+    let plain = tmp.path().join("plain");
+    let cfg = write_config(tmp.path(), "plain.toml", TINY, &plain);
+    assert!(datagen(&["--config", cfg.to_str().unwrap()])
+        .status
+        .success());
+    assert!(!plain.join("train-fusion").exists());
+    assert!(
+        tree(&plain.join("train/episodes")) == tree(&out.join("train/episodes")),
+        "train/ changed when train-fusion/ was added"
+    );
 }
 
 #[test]

@@ -41,6 +41,11 @@ pub struct TrainSetConfig {
     /// Largest start offset from the lane centre, metres (drawn uniformly).
     #[serde(default = "default_start_offset")]
     pub start_offset_max_m: f64,
+    /// Episodes of a second training set, `<output>/train-fusion/`, drawn like
+    /// the training episodes but in other towns: the fusion heads are fitted
+    /// on it, on features of frozen producers that never saw it (0: none).
+    #[serde(default)]
+    pub fusion_episodes: u32,
     #[serde(default)]
     pub noise: NoiseConfig,
 }
@@ -128,6 +133,11 @@ impl DatagenConfig {
     /// Folder of the training set.
     pub fn train_dir(&self) -> PathBuf {
         self.output.join("train")
+    }
+
+    /// Folder of the held-out training set of the fusion heads.
+    pub fn train_fusion_dir(&self) -> PathBuf {
+        self.output.join("train-fusion")
     }
 
     /// Folder of the test set in `weather`.

@@ -1,7 +1,9 @@
 //! Stage 0: record datasets with the built-in simulator.
 //!
 //! Writes `<output>/train/` (expert drives with steering noise, in the
-//! training weather) and one `<output>/test-<Weather>/` per test weather
+//! training weather), with `train.fusion_episodes > 0` a second such set in
+//! other towns, `<output>/train-fusion/` (the fusion heads' training data),
+//! and one `<output>/test-<Weather>/` per test weather
 //! (noise-free drives starting `lead_in_m` before a left or right turn; the
 //! same drives in every weather, so only the appearance differs). Episodes
 //! are recorded in parallel, each atomically; `datagen.json`, written last,
@@ -31,6 +33,7 @@ pub const DATAGEN_JSON: &str = "datagen.json";
 /// Random streams, so that train and test draws never overlap.
 const TRAIN_STREAM: u64 = 0x7472_6169_6e00_0000;
 const TEST_STREAM: u64 = 0x7465_7374_0000_0000;
+const FUSION_TRAIN_STREAM: u64 = 0x6675_7369_6f6e_0000;
 
 /// One episode to record.
 #[derive(Debug, Clone, PartialEq)]
@@ -62,10 +65,15 @@ fn drive_length(cfg: &DatagenConfig, frames: u32) -> f64 {
 
 /// Training drives: a new town each, starting anywhere near the road's start.
 fn plan_train(cfg: &DatagenConfig) -> DatasetPlan {
+    plan_training_set(cfg, cfg.train_dir(), cfg.train.episodes, TRAIN_STREAM)
+}
+
+/// `episodes` training drives into `dir`, drawn from random stream `stream`.
+fn plan_training_set(cfg: &DatagenConfig, dir: PathBuf, episodes: u32, stream: u64) -> DatasetPlan {
     let t = &cfg.train;
-    let episodes = (0..t.episodes)
+    let episodes = (0..episodes)
         .map(|i| {
-            let mut rng = Rng::derive(cfg.seed ^ TRAIN_STREAM, i as u64);
+            let mut rng = Rng::derive(cfg.seed ^ stream, i as u64);
             let start_s = rng.range(5.0, 60.0);
             let start = Scenario {
                 world_seed: rng.next_u64(),
@@ -88,7 +96,7 @@ fn plan_train(cfg: &DatagenConfig) -> DatasetPlan {
         })
         .collect();
     DatasetPlan {
-        dir: cfg.train_dir(),
+        dir,
         weather: t.weather,
         episodes,
     }
@@ -139,6 +147,14 @@ fn plan_test_episodes(cfg: &DatagenConfig) -> Vec<EpisodePlan> {
 pub fn plan(cfg: &DatagenConfig) -> Vec<DatasetPlan> {
     let test_episodes = plan_test_episodes(cfg);
     let mut plans = vec![plan_train(cfg)];
+    if cfg.train.fusion_episodes > 0 {
+        plans.push(plan_training_set(
+            cfg,
+            cfg.train_fusion_dir(),
+            cfg.train.fusion_episodes,
+            FUSION_TRAIN_STREAM,
+        ));
+    }
     for &weather in &cfg.test.weathers {
         plans.push(DatasetPlan {
             dir: cfg.test_dir(weather),
