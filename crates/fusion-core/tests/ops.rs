@@ -11,7 +11,9 @@ use candle_core::{DType, Device, Module, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
 use fusion_core::models::{init_pytorch_default, DepthNet, DepthNetConfig, SegNet, SegNetConfig};
 use fusion_core::ops::{conv2d, conv2d_stock, conv_transpose2d, conv_transpose2d_stock, Kernels};
-use fusion_core::train::{huber, pixel_cross_entropy, AdamW, AdamWConfig};
+use fusion_core::train::{
+    huber, pixel_cross_entropy_stock, pixel_cross_entropy_with, AdamW, AdamWConfig,
+};
 use fusion_sim::Rng;
 
 fn randn(rng: &mut Rng, shape: &[usize], scale: f64) -> Tensor {
@@ -244,12 +246,65 @@ fn seg_net_trains_to_the_same_loss_with_either_kernels() {
             kernels,
             ..Default::default()
         };
-        let loss = |n: &SegNet| pixel_cross_entropy(&n.forward(&x).unwrap(), &t, None).unwrap();
+        let loss = |n: &SegNet| {
+            pixel_cross_entropy_with(&n.forward(&x).unwrap(), &t, None, kernels).unwrap()
+        };
         train_losses(6, |vb| SegNet::new(&cfg, vb), loss)
     };
     let (fused, stock) = (run(Kernels::Fused), run(Kernels::Candle));
     assert!(fused[5] < fused[0], "fused did not learn: {fused:?}");
     for (i, (a, b)) in fused.iter().zip(&stock).enumerate() {
         assert!((a - b).abs() <= 1e-4 * b.abs(), "step {i}: {a} vs {b}");
+    }
+}
+
+#[test]
+fn pixel_cross_entropy_matches_candle_value_and_gradient() {
+    // The seg net's logits [B, 8, 128, 128] (batch 3 and 1) and a small odd
+    // shape whose pixel count is not a multiple of the kernel's block; plain
+    // mean and class weights; u8 and u32 targets; an upstream gradient != 1.
+    let mut rng = Rng::new(30);
+    for (i, &(b, c, h, w)) in [(3, 8, 128, 128), (1, 8, 128, 128), (2, 5, 23, 29)]
+        .iter()
+        .enumerate()
+    {
+        let z = Var::from_tensor(&randn(&mut rng, &[b, c, h, w], 3.0)).unwrap();
+        let ids: Vec<u8> = (0..b * h * w).map(|_| rng.below(c) as u8).collect();
+        let t8 = Tensor::from_vec(ids, (b, h, w), &Device::Cpu).unwrap();
+        let t32 = t8.to_dtype(DType::U32).unwrap();
+        let wts: Vec<f32> = (0..c).map(|_| rng.range(0.2, 3.0) as f32).collect();
+        let wt = Tensor::new(wts.as_slice(), &Device::Cpu).unwrap();
+        for (t, weights) in [(&t8, None), (&t32, Some(&wt)), (&t8, Some(&wt))] {
+            let what = format!("shape {i}, {:?}, weights {}", t.dtype(), weights.is_some());
+            let ours = pixel_cross_entropy_with(z.as_tensor(), t, weights, Kernels::Fused).unwrap();
+            let stock = pixel_cross_entropy_stock(z.as_tensor(), t, weights).unwrap();
+            let e = rel_diff(&ours, &stock);
+            assert!(e <= 1e-4, "{what}: loss off by {e}");
+            let up = |l: Tensor| ((l * 2.5).unwrap() + 1.0).unwrap().backward().unwrap();
+            let (g1, g2) = (up(ours), up(stock));
+            let e = rel_diff(g1.get(&z).unwrap(), g2.get(&z).unwrap());
+            assert!(e <= 1e-4, "{what}: gradient off by {e}");
+        }
+    }
+}
+
+#[test]
+fn pixel_cross_entropy_kernels_reject_bad_arguments_alike() {
+    let dev = Device::Cpu;
+    let l = Tensor::zeros((1, 3, 2, 2), DType::F32, &dev).unwrap();
+    let bad_id = Tensor::new(&[[[0u8, 3], [1, 0]]], &dev).unwrap();
+    let bad_shape = Tensor::zeros((1, 2, 3), DType::U8, &dev).unwrap();
+    let bad_dtype = Tensor::zeros((1, 2, 2), DType::F32, &dev).unwrap();
+    let ok = Tensor::zeros((1, 2, 2), DType::U8, &dev).unwrap();
+    let bad_w = Tensor::ones(2, DType::F32, &dev).unwrap();
+    for k in [Kernels::Fused, Kernels::Candle] {
+        for (t, w) in [
+            (&bad_id, None),
+            (&bad_shape, None),
+            (&bad_dtype, None),
+            (&ok, Some(&bad_w)),
+        ] {
+            assert!(pixel_cross_entropy_with(&l, t, w, k).is_err(), "{k:?}");
+        }
     }
 }

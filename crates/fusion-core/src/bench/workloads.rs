@@ -13,7 +13,7 @@ use crate::models::{
     init_pytorch_default, DepthNet, DepthNetConfig, FusionConfig, FusionHead, SegNet, SegNetConfig,
 };
 use crate::ops::Kernels;
-use crate::train::{huber, pixel_cross_entropy, AdamW, AdamWConfig};
+use crate::train::{huber, pixel_cross_entropy_with, AdamW, AdamWConfig};
 
 /// One measurement kind.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -125,7 +125,7 @@ pub fn train_step(stage: Stage, b: usize, seed: u64, kernels: Kernels) -> Result
             let mut opt = AdamW::from_varmap(&vm, opt_cfg)?;
             Box::new(move || {
                 // [B, 3, 128, 128] -> [B, 8, 128, 128] vs [B, 128, 128] -> []
-                let loss = pixel_cross_entropy(&net.forward(&x)?, &t, None)?;
+                let loss = pixel_cross_entropy_with(&net.forward(&x)?, &t, None, kernels)?;
                 opt.backward_step(&loss)?;
                 Ok(loss.to_scalar::<f32>()?)
             })

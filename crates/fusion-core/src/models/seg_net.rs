@@ -189,6 +189,11 @@ impl SegNet {
         }
     }
 
+    /// The convolution kernels this net was built with.
+    pub fn kernels(&self) -> Kernels {
+        self.kernels
+    }
+
     /// `conv{i}` + ReLU.
     fn conv(&self, i: usize, x: &Tensor) -> Result<Tensor> {
         conv2d_layer(&self.convs[i], x, true, self.kernels)

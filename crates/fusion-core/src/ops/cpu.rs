@@ -66,6 +66,37 @@ pub fn batch_ranges(n: usize) -> Vec<std::ops::Range<usize>> {
     (0..n).step_by(per).map(|a| a..(a + per).min(n)).collect()
 }
 
+/// Runs `f` on each range of [`batch_ranges`]`(n)` in parallel; the results
+/// come back in range order (so reductions over them are deterministic).
+pub fn par_ranges<T: Send>(n: usize, f: impl Fn(std::ops::Range<usize>) -> T + Sync) -> Vec<T> {
+    use rayon::prelude::*;
+    batch_ranges(n).into_par_iter().map(&f).collect()
+}
+
+/// As [`par_ranges`], with each range's own part of `out` (`per` elements per
+/// item, `out.len() >= n * per`; `per = 0` gives empty parts).
+pub fn par_ranges_mut<T: Send>(
+    n: usize,
+    out: &mut [f32],
+    per: usize,
+    f: impl Fn(std::ops::Range<usize>, &mut [f32]) -> T + Sync,
+) -> Vec<T> {
+    use rayon::prelude::*;
+    let ranges = batch_ranges(n);
+    let mut parts: Vec<&mut [f32]> = Vec::with_capacity(ranges.len());
+    let mut rest = out;
+    for r in &ranges {
+        let (head, tail) = std::mem::take(&mut rest).split_at_mut(r.len() * per);
+        parts.push(head);
+        rest = tail;
+    }
+    ranges
+        .into_par_iter()
+        .zip(parts.into_par_iter())
+        .map(|(r, part)| f(r, part))
+        .collect()
+}
+
 /// `g = grad * (y > 0)` when `relu`, else a copy of `grad`; also adds each
 /// channel's sum of `g` to `db` (`g` and `grad` are `[c, n]`).
 pub fn relu_grad_and_bias(

@@ -19,7 +19,7 @@ use crate::models::{init_pytorch_default, SegNet};
 use crate::train::epoch::{self, write_json, STREAM_INIT};
 use crate::train::images::check_image_size;
 use crate::train::{
-    pixel_cross_entropy, split_for_training, AdamW, Images, Task, Validation, Wanted,
+    pixel_cross_entropy_with, split_for_training, AdamW, Images, Task, Validation, Wanted,
 };
 
 pub const STAGE: &str = "seg";
@@ -77,7 +77,12 @@ impl Task for SegTask<'_> {
         let x = self.images.rgb_batch(&idx, &mut self.fbuf, &self.dev)?; // [B, 3, 128, 128]
         let y = self.images.label_batch(&idx, &mut self.lbuf, &self.dev)?; // [B, 128, 128]
         let logits = self.net.forward(&x)?; // [B, C, 128, 128]
-        Ok(pixel_cross_entropy(&logits, &y, self.weights.as_ref())?)
+        Ok(pixel_cross_entropy_with(
+            &logits,
+            &y,
+            self.weights.as_ref(),
+            self.net.kernels(),
+        )?)
     }
 
     fn validate(&mut self) -> Result<Validation> {
@@ -88,7 +93,8 @@ impl Task for SegTask<'_> {
             let x = self.images.rgb_batch(idx, &mut self.fbuf, &self.dev)?;
             let y = self.images.label_batch(idx, &mut self.lbuf, &self.dev)?;
             let logits = self.net.forward(&x)?.detach(); // [B, C, 128, 128]
-            let loss = pixel_cross_entropy(&logits, &y, self.weights.as_ref())?;
+            let loss =
+                pixel_cross_entropy_with(&logits, &y, self.weights.as_ref(), self.net.kernels())?;
             loss_sum += f64::from(loss.to_scalar::<f32>()?) * idx.len() as f64;
             let pred = logits.argmax(1)?.flatten_all()?.to_vec1::<u32>()?; // [B*H*W]
             for (&t, &p) in self.lbuf.iter().zip(&pred) {

@@ -6,9 +6,13 @@
 //! - [`pixel_cross_entropy`]: segmentation, logits `[B, C, H, W]` and class ids
 //!   `[B, H, W]` (u8 or u32); mean over pixels, or with class weights the
 //!   weighted mean of PyTorch's `CrossEntropyLoss(weight=w)`:
-//!   `sum_i w[y_i] * nll_i / sum_i w[y_i]`.
+//!   `sum_i w[y_i] * nll_i / sum_i w[y_i]`. One fused custom op on the CPU
+//!   ([`crate::ops::cross_entropy`]), candle's stock ops elsewhere or with
+//!   [`pixel_cross_entropy_with`]`(.., Kernels::Candle)`.
 
 use candle_core::{bail, DType, Result, Tensor, D};
+
+use crate::ops::{Kernels, PixelCrossEntropy};
 
 /// The Huber delta used wherever steering is regressed.
 pub const HUBER_DELTA: f64 = 1.0;
@@ -21,8 +25,80 @@ pub fn huber(pred: &Tensor, target: &Tensor) -> Result<Tensor> {
 
 /// Per-pixel cross-entropy. `logits`: `[B, C, H, W]` float; `targets`:
 /// `[B, H, W]` u8 or u32 with ids `< C`; `class_weights`: optional `[C]`.
-/// Returns a scalar.
+/// Returns a scalar. One fused pass ([`PixelCrossEntropy`]) for f32 logits on
+/// the CPU, candle's stock ops otherwise; see [`pixel_cross_entropy_with`].
 pub fn pixel_cross_entropy(
+    logits: &Tensor,
+    targets: &Tensor,
+    class_weights: Option<&Tensor>,
+) -> Result<Tensor> {
+    pixel_cross_entropy_with(logits, targets, class_weights, Kernels::Fused)
+}
+
+/// [`pixel_cross_entropy`] with the kernels chosen: `Fused` is the one-pass
+/// custom op on f32 CPU logits (stock ops elsewhere), `Candle` always the
+/// stock ops (permute to `[N, C]`, `log_softmax`, gather).
+pub fn pixel_cross_entropy_with(
+    logits: &Tensor,
+    targets: &Tensor,
+    class_weights: Option<&Tensor>,
+    kernels: Kernels,
+) -> Result<Tensor> {
+    let (b, c, h, w) = logits.dims4()?;
+    if targets.dims() != [b, h, w] {
+        bail!(
+            "cross-entropy: targets {:?} do not match logits {:?} (want [B, H, W])",
+            targets.dims(),
+            logits.dims()
+        )
+    }
+    if !matches!(targets.dtype(), DType::U8 | DType::U32) {
+        bail!(
+            "cross-entropy: targets must be u8 or u32, got {:?}",
+            targets.dtype()
+        )
+    }
+    if let Some(wt) = class_weights {
+        if wt.dims() != [c] {
+            bail!(
+                "cross-entropy: class weights {:?} do not match {c} classes",
+                wt.dims()
+            )
+        }
+    }
+    let fused = kernels == Kernels::Fused
+        && logits.device().is_cpu()
+        && logits.dtype() == DType::F32
+        && targets.device().is_cpu();
+    if !fused {
+        return pixel_cross_entropy_stock(logits, targets, class_weights);
+    }
+    let ids: Vec<u32> = match targets.dtype() {
+        DType::U8 => targets
+            .flatten_all()?
+            .to_vec1::<u8>()?
+            .into_iter()
+            .map(u32::from)
+            .collect(),
+        _ => targets.flatten_all()?.to_vec1::<u32>()?,
+    };
+    if let Some(&max) = ids.iter().max() {
+        if max as usize >= c {
+            bail!("cross-entropy: class id {max} out of range for {c} classes")
+        }
+    }
+    let weights = match class_weights {
+        Some(wt) => Some(wt.to_dtype(DType::F32)?.to_vec1::<f32>()?),
+        None => None,
+    };
+    logits
+        .contiguous()?
+        .apply_op1(PixelCrossEntropy::new(ids, weights))
+}
+
+/// The stock-candle cross-entropy (any device): `[B, C, H, W] -> [N, C]`
+/// permute, `log_softmax`, gather. Arguments as [`pixel_cross_entropy`].
+pub fn pixel_cross_entropy_stock(
     logits: &Tensor,
     targets: &Tensor,
     class_weights: Option<&Tensor>,

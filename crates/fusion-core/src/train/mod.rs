@@ -35,4 +35,4 @@ pub use epoch::{LoopConfig, LoopHistory, Task, Validation};
 pub use error::TrainError;
 pub use failure::{FailureConfig, FailureInjector, RgbFailureKind, SensorCondition};
 pub use images::{split_by_episode, split_for_training, Images, Split, Wanted};
-pub use loss::{huber, pixel_cross_entropy};
+pub use loss::{huber, pixel_cross_entropy, pixel_cross_entropy_stock, pixel_cross_entropy_with};

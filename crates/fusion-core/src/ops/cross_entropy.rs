@@ -1,0 +1,196 @@
+//! Per-pixel softmax cross-entropy over `[B, C, H, W]` logits in one pass, as a
+//! candle `CustomOp1` for f32 on the CPU (no permute to `[N, C]`, no
+//! `log_softmax` tensor, no gather).
+//!
+//! `loss = sum_i w[t_i] (lse_i - z_i[t_i]) / sum_i w[t_i]` over the `N = B H W`
+//! pixels `i`, with `lse_i = log sum_c exp z_i[c]` and `w = 1` without class
+//! weights (then the plain mean), as PyTorch's
+//! `F.cross_entropy(logits, targets, weight=w)`.
+//!
+//! Backward, also one pass: `dz_i[c] = g w[t_i] / sum_j w[t_j] (softmax_i[c] -
+//! [c == t_i])` with `g` the loss's upstream gradient. Both directions walk a
+//! sample's pixels in blocks, channel-outer (channel planes are contiguous),
+//! with per-pixel max and sum vectors for the block; samples are split over
+//! the threads ([`super::cpu::par_ranges`]), partial sums added in a fixed order.
+//!
+//! [`crate::train::pixel_cross_entropy`] validates the arguments and picks this
+//! op or the stock candle ops.
+
+use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+
+use super::cpu::{f32_slice, par_ranges, par_ranges_mut};
+
+const NAME: &str = "fusion-pixel-cross-entropy";
+
+/// Pixels per block: 8 channels x 512 pixels x 4 bytes = 16 KiB stays in L1/L2.
+const BLOCK: usize = 512;
+
+/// The op over the logits; targets and weights are constants of the op.
+#[derive(Debug, Clone)]
+pub struct PixelCrossEntropy {
+    /// `[B * H * W]` class ids, each `< C` (checked by the caller).
+    targets: Vec<u32>,
+    /// `[C]` class weights, or none (all 1).
+    weights: Option<Vec<f32>>,
+}
+
+impl PixelCrossEntropy {
+    /// `targets`: `B H W` ids `< C`; `weights`: `C` values or none.
+    pub fn new(targets: Vec<u32>, weights: Option<Vec<f32>>) -> Self {
+        Self { targets, weights }
+    }
+
+    fn weight(&self, t: u32) -> f32 {
+        self.weights.as_ref().map_or(1.0, |w| w[t as usize])
+    }
+
+    fn dims(&self, l: &Layout) -> Result<(usize, usize, usize)> {
+        let (b, c, h, w) = l.shape().dims4()?;
+        let n = h * w;
+        if self.targets.len() != b * n {
+            bail!(
+                "{NAME}: {} targets for logits {:?}",
+                self.targets.len(),
+                l.shape().dims()
+            )
+        }
+        if let Some(wt) = &self.weights {
+            if wt.len() != c {
+                bail!("{NAME}: {} class weights for {c} classes", wt.len())
+            }
+        }
+        if let Some(&t) = self.targets.iter().max() {
+            if t as usize >= c {
+                bail!("{NAME}: class id {t} out of range for {c} classes")
+            }
+        }
+        Ok((b, c, n))
+    }
+
+    /// `sum_i w[t_i]` over every pixel.
+    fn weight_sum(&self) -> f64 {
+        match &self.weights {
+            None => self.targets.len() as f64,
+            Some(_) => self.targets.iter().map(|&t| self.weight(t) as f64).sum(),
+        }
+    }
+}
+
+/// Per-pixel max `m` and `s = sum_c exp(z_c - m)` of one block: `z` is the
+/// sample's `[C, n]` logits, the block is pixels `p0..p0 + m.len()`.
+fn block_max_sum(z: &[f32], c: usize, n: usize, p0: usize, m: &mut [f32], s: &mut [f32]) {
+    let len = m.len();
+    m.copy_from_slice(&z[p0..p0 + len]);
+    for k in 1..c {
+        let row = &z[k * n + p0..k * n + p0 + len];
+        for (mv, &v) in m.iter_mut().zip(row) {
+            *mv = mv.max(v);
+        }
+    }
+    s.fill(0.0);
+    for k in 0..c {
+        let row = &z[k * n + p0..k * n + p0 + len];
+        for ((sv, &v), &mv) in s.iter_mut().zip(row).zip(m.iter()) {
+            *sv += (v - mv).exp();
+        }
+    }
+}
+
+impl CustomOp1 for PixelCrossEntropy {
+    fn name(&self) -> &'static str {
+        NAME
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, c, n) = self.dims(l)?;
+        let z = f32_slice(s, l, NAME, "logits")?;
+        // One weighted NLL sum per range of samples.
+        let partials = par_ranges(b, |range| {
+            let mut total = 0f64;
+            let (mut m, mut sm) = ([0f32; BLOCK], [0f32; BLOCK]);
+            for i in range {
+                let zb = &z[i * c * n..(i + 1) * c * n];
+                let tb = &self.targets[i * n..(i + 1) * n];
+                for p0 in (0..n).step_by(BLOCK) {
+                    let len = BLOCK.min(n - p0);
+                    let (m, sm) = (&mut m[..len], &mut sm[..len]);
+                    block_max_sum(zb, c, n, p0, m, sm);
+                    let mut acc = 0f32;
+                    for (j, (&mv, &sv)) in m.iter().zip(sm.iter()).enumerate() {
+                        let p = p0 + j;
+                        let t = tb[p];
+                        let nll = mv + sv.ln() - zb[t as usize * n + p];
+                        acc += self.weight(t) * nll;
+                    }
+                    total += acc as f64;
+                }
+            }
+            total
+        });
+        let loss = partials.iter().sum::<f64>() / self.weight_sum();
+        Ok((CpuStorage::F32(vec![loss as f32]), Shape::from(())))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        let g = grad_res
+            .to_dtype(candle_core::DType::F32)?
+            .to_scalar::<f32>()?;
+        let back = PixelCrossEntropyBackward {
+            op: self,
+            scale: (g as f64 / self.weight_sum()) as f32,
+        };
+        Ok(Some(arg.apply_op1_no_bwd(&back)?))
+    }
+}
+
+/// `logits -> dloss/dlogits`, given the upstream gradient folded into `scale`.
+struct PixelCrossEntropyBackward<'a> {
+    op: &'a PixelCrossEntropy,
+    /// `g / sum_i w[t_i]`.
+    scale: f32,
+}
+
+impl CustomOp1 for PixelCrossEntropyBackward<'_> {
+    fn name(&self) -> &'static str {
+        "fusion-pixel-cross-entropy-backward"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, c, n) = self.op.dims(l)?;
+        let z = f32_slice(s, l, NAME, "logits")?;
+        let per = c * n;
+        let mut dz = vec![0f32; b * per];
+        par_ranges_mut(b, &mut dz, per, |range, part| {
+            let (mut m, mut sm) = ([0f32; BLOCK], [0f32; BLOCK]);
+            let mut coef = [0f32; BLOCK];
+            for (db, i) in part.chunks_exact_mut(per).zip(range) {
+                let zb = &z[i * per..(i + 1) * per];
+                let tb = &self.op.targets[i * n..(i + 1) * n];
+                for p0 in (0..n).step_by(BLOCK) {
+                    let len = BLOCK.min(n - p0);
+                    let (m, sm, coef) = (&mut m[..len], &mut sm[..len], &mut coef[..len]);
+                    let tq = &tb[p0..p0 + len];
+                    block_max_sum(zb, c, n, p0, m, sm);
+                    // softmax * scale * w[t] = exp(z - m) * coef
+                    for ((cv, &sv), &t) in coef.iter_mut().zip(sm.iter()).zip(tq) {
+                        *cv = self.scale * self.op.weight(t) / sv;
+                    }
+                    for k in 0..c {
+                        let r = k * n + p0..k * n + p0 + len;
+                        let (row, out) = (&zb[r.clone()], &mut db[r]);
+                        for (((o, &v), &mv), &cv) in
+                            out.iter_mut().zip(row).zip(m.iter()).zip(coef.iter())
+                        {
+                            *o = (v - mv).exp() * cv;
+                        }
+                    }
+                    // - scale * w[t] at the target class
+                    for (j, &t) in tq.iter().enumerate() {
+                        db[t as usize * n + p0 + j] -= self.scale * self.op.weight(t);
+                    }
+                }
+            }
+        });
+        Ok((CpuStorage::F32(dz), l.shape().clone()))
+    }
+}
