@@ -97,6 +97,24 @@ pub fn par_ranges_mut<T: Send>(
         .collect()
 }
 
+/// Lanes of the partial sums below: enough independent accumulators for the
+/// compiler to vectorise a sum (a single `f32` accumulator forces the
+/// sequential order, i.e. scalar code).
+const LANES: usize = 16;
+
+/// `sum(v)` over `LANES` interleaved partial sums, added in a fixed order.
+pub fn lane_sum(v: &[f32]) -> f32 {
+    let mut acc = [0f32; LANES];
+    let chunks = v.chunks_exact(LANES);
+    let tail: f32 = chunks.remainder().iter().sum();
+    for c in chunks {
+        for (a, &x) in acc.iter_mut().zip(c) {
+            *a += x;
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
 /// `g = grad * (y > 0)` when `relu`, else a copy of `grad`; also adds each
 /// channel's sum of `g` to `db` (`g` and `grad` are `[c, n]`).
 pub fn relu_grad_and_bias(
@@ -110,20 +128,14 @@ pub fn relu_grad_and_bias(
     for (c, dbc) in db.iter_mut().enumerate() {
         let r = c * n..(c + 1) * n;
         let (gs, ys, out) = (&grad[r.clone()], &y[r.clone()], &mut g[r]);
-        let mut sum = 0.0f32;
         if relu {
             for ((o, &gv), &yv) in out.iter_mut().zip(gs).zip(ys) {
-                let v = if yv > 0.0 { gv } else { 0.0 };
-                *o = v;
-                sum += v;
+                *o = if yv > 0.0 { gv } else { 0.0 };
             }
         } else {
-            for (o, &gv) in out.iter_mut().zip(gs) {
-                *o = gv;
-                sum += gv;
-            }
+            out.copy_from_slice(gs);
         }
-        *dbc += sum;
+        *dbc += lane_sum(out);
     }
 }
 
@@ -156,6 +168,14 @@ mod tests {
             });
             assert!(a.iter().all(|&v| v == 1.0));
         });
+    }
+
+    #[test]
+    fn lane_sum_adds_every_element() {
+        for n in [0usize, 1, 15, 16, 17, 100] {
+            let v: Vec<f32> = (0..n).map(|i| i as f32).collect();
+            assert_eq!(lane_sum(&v), (n * n.saturating_sub(1) / 2) as f32, "{n}");
+        }
     }
 
     #[test]

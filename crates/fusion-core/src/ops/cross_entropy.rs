@@ -76,6 +76,34 @@ impl PixelCrossEntropy {
     }
 }
 
+/// `exp(x)` for `x <= 0` (the kernel only takes it of `z - max`), branch-free
+/// so that the loops calling it vectorise: Cephes' `expf` (range reduction by
+/// `ln 2` in two parts, degree-5 polynomial), relative error below 2e-7 for
+/// `x >= -87`; below that it returns about `exp(-87)` instead of a subnormal
+/// or 0, which is below every tolerance that matters here (a softmax term
+/// `< 2e-38`).
+#[inline(always)]
+pub fn exp_nonpositive(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const C1: f32 = 0.693_359_4;
+    const C2: f32 = -2.121_944_4e-4;
+    // 1.5 * 2^23: adding it rounds to an integer, kept in the low mantissa bits.
+    const MAGIC: f32 = 12_582_912.0;
+    let x = x.clamp(-87.0, 0.0);
+    let m = x * LOG2E + MAGIC;
+    let n = m - MAGIC; // round(x / ln 2), as a float
+    let ni = m.to_bits() as i32 - MAGIC.to_bits() as i32; // the same, as an integer
+    let r = x - n * C1 - n * C2;
+    let mut p = 1.987_569_1e-4f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 0.5;
+    let e = p * r * r + r + 1.0;
+    e * f32::from_bits(((ni + 127) << 23) as u32)
+}
+
 /// Per-pixel max `m` and `s = sum_c exp(z_c - m)` of one block: `z` is the
 /// sample's `[C, n]` logits, the block is pixels `p0..p0 + m.len()`.
 fn block_max_sum(z: &[f32], c: usize, n: usize, p0: usize, m: &mut [f32], s: &mut [f32]) {
@@ -91,7 +119,7 @@ fn block_max_sum(z: &[f32], c: usize, n: usize, p0: usize, m: &mut [f32], s: &mu
     for k in 0..c {
         let row = &z[k * n + p0..k * n + p0 + len];
         for ((sv, &v), &mv) in s.iter_mut().zip(row).zip(m.iter()) {
-            *sv += (v - mv).exp();
+            *sv += exp_nonpositive(v - mv);
         }
     }
 }
@@ -181,7 +209,7 @@ impl CustomOp1 for PixelCrossEntropyBackward<'_> {
                         for (((o, &v), &mv), &cv) in
                             out.iter_mut().zip(row).zip(m.iter()).zip(coef.iter())
                         {
-                            *o = (v - mv).exp() * cv;
+                            *o = exp_nonpositive(v - mv) * cv;
                         }
                     }
                     // - scale * w[t] at the target class
@@ -192,5 +220,24 @@ impl CustomOp1 for PixelCrossEntropyBackward<'_> {
             }
         });
         Ok((CpuStorage::F32(dz), l.shape().clone()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_nonpositive_matches_std_exp() {
+        let mut worst = 0f64;
+        for i in 0..=200_000 {
+            let x = -87.0 * i as f32 / 200_000.0;
+            let (got, want) = (exp_nonpositive(x) as f64, (x as f64).exp());
+            worst = worst.max((got - want).abs() / want);
+        }
+        assert!(worst < 2e-7, "worst relative error {worst}");
+        assert_eq!(exp_nonpositive(0.0), 1.0);
+        assert!(exp_nonpositive(-1e4) < 2e-38);
+        assert!(exp_nonpositive(f32::NEG_INFINITY) < 2e-38);
     }
 }
