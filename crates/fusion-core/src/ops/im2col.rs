@@ -10,6 +10,10 @@
 
 use super::cpu::with_scratch;
 
+/// `(phase q, shift d, first output, end output)` of one kernel offset, see
+/// [`Geometry::tap`].
+type Tap = (usize, isize, usize, usize);
+
 /// Shape of one sample's convolution (the "input" side is the side the kernel
 /// slides over: the conv's input, or a transposed conv's output).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -73,7 +77,7 @@ impl Geometry {
     /// the stride phase `q` of the inputs it reads, the shift `d` (input
     /// `o * s + kk - p = s * (o + d) + q`), and the range of outputs `o` whose
     /// input lies inside, i.e. `0 <= o + d < ceil((len - q) / s)`.
-    fn tap(&self, kk: usize, len: usize, out: usize) -> (usize, isize, usize, usize) {
+    fn tap(&self, kk: usize, len: usize, out: usize) -> Tap {
         let t = kk as isize - self.p as isize;
         let s = self.s as isize;
         let (q, d) = (t.rem_euclid(s), t.div_euclid(s));
@@ -92,9 +96,20 @@ impl Geometry {
             for iy in 0..self.h {
                 let src = &x[(ci * self.h + iy) * w..][..w];
                 let (qy, i) = (iy % s, iy / s);
+                let plane = |qx: usize| ((ci * s + qy) * s + qx) * hq * wq + i * wq;
+                if s == 2 && w % 2 == 0 {
+                    // De-interleave even and odd columns (a loop that vectorises).
+                    let (p0, p1) = (plane(0), plane(1));
+                    let (lo, hi) = ph.split_at_mut(p1);
+                    let (e, o) = (&mut lo[p0..p0 + wq], &mut hi[..wq]);
+                    for ((pair, e), o) in src.chunks_exact(2).zip(e).zip(o) {
+                        *e = pair[0];
+                        *o = pair[1];
+                    }
+                    continue;
+                }
                 for qx in 0..s {
-                    let plane = ((ci * s + qy) * s + qx) * hq * wq;
-                    let dst = &mut ph[plane + i * wq..][..wq];
+                    let dst = &mut ph[plane(qx)..][..wq];
                     for (d, v) in dst.iter_mut().zip(src.iter().skip(qx).step_by(s)) {
                         *d = *v;
                     }
@@ -112,15 +127,29 @@ impl Geometry {
             for iy in 0..self.h {
                 let dst = &mut x[(ci * self.h + iy) * w..][..w];
                 let (qy, i) = (iy % s, iy / s);
+                let plane = |qx: usize| ((ci * s + qy) * s + qx) * hq * wq + i * wq;
+                if s == 2 && w % 2 == 0 {
+                    let (e, o) = (&ph[plane(0)..][..wq], &ph[plane(1)..][..wq]);
+                    for ((pair, e), o) in dst.chunks_exact_mut(2).zip(e).zip(o) {
+                        pair[0] += *e;
+                        pair[1] += *o;
+                    }
+                    continue;
+                }
                 for qx in 0..s {
-                    let plane = ((ci * s + qy) * s + qx) * hq * wq;
-                    let src = &ph[plane + i * wq..][..wq];
+                    let src = &ph[plane(qx)..][..wq];
                     for (d, v) in dst.iter_mut().skip(qx).step_by(s).zip(src) {
                         *d += *v;
                     }
                 }
             }
         }
+    }
+
+    /// [`Self::tap`] of every kernel offset, along the rows and the columns.
+    fn taps(&self) -> (Vec<Tap>, Vec<Tap>) {
+        let along = |len, out| (0..self.k).map(|kk| self.tap(kk, len, out)).collect();
+        (along(self.h, self.ho), along(self.w, self.wo))
     }
 
     /// Fills `col` (`rows() x cols()`) from one sample `x` (`c x h x w`).
@@ -142,29 +171,56 @@ impl Geometry {
     fn im2col_phased(&self, ph: &[f32], col: &mut [f32]) {
         let (k, s, wo, n) = (self.k, self.s, self.wo, self.cols());
         let (hq, wq) = (self.phase_len(self.h), self.phase_len(self.w));
+        let (ty, tx) = self.taps();
         let col = &mut col[..self.rows() * n];
-        for (r, row) in col.chunks_exact_mut(n).enumerate() {
-            let (ci, ky, kx) = (r / (k * k), (r / k) % k, r % k);
-            let (qy, dy, oy0, oy1) = self.tap(ky, self.h, self.ho);
-            let (qx, dx, ox0, ox1) = self.tap(kx, self.w, wo);
-            let plane = &ph[((ci * s + qy) * s + qx) * hq * wq..][..hq * wq];
-            for (oy, seg) in row.chunks_exact_mut(wo).enumerate() {
-                if oy < oy0 || oy >= oy1 || ox0 == ox1 {
-                    seg.fill(0.0);
-                    continue;
+        let mut rows = col.chunks_exact_mut(n);
+        for ci in 0..self.c {
+            for &(qy, dy, oy0, oy1) in &ty {
+                for &(qx, dx, ox0, ox1) in &tx {
+                    let Some(row) = rows.next() else { return };
+                    let plane = &ph[((ci * s + qy) * s + qx) * hq * wq..][..hq * wq];
+                    if oy0 == oy1 || ox0 == ox1 {
+                        row.fill(0.0);
+                        continue;
+                    }
+                    // Output (oy, ox) reads plane[(oy + dy) wq + ox + dx].
+                    let off = dy * wq as isize + dx;
+                    if wq == wo {
+                        // Row-major alike: the whole window is one contiguous copy
+                        // (columns outside ox0..ox1 get neighbours' values, then 0).
+                        let (lo, hi) = (oy0 * wo + ox0, (oy1 - 1) * wo + ox1);
+                        let src = (lo as isize + off) as usize;
+                        row[..lo].fill(0.0);
+                        row[lo..hi].copy_from_slice(&plane[src..src + (hi - lo)]);
+                        row[hi..].fill(0.0);
+                        if ox0 > 0 || ox1 < wo {
+                            for seg in row[oy0 * wo..oy1 * wo].chunks_exact_mut(wo) {
+                                seg[..ox0].fill(0.0);
+                                seg[ox1..].fill(0.0);
+                            }
+                        }
+                        continue;
+                    }
+                    row[..oy0 * wo].fill(0.0);
+                    row[oy1 * wo..].fill(0.0);
+                    for oy in oy0..oy1 {
+                        let seg = &mut row[oy * wo..(oy + 1) * wo];
+                        seg[..ox0].fill(0.0);
+                        seg[ox1..].fill(0.0);
+                        let start = ((oy * wq + ox0) as isize + off) as usize;
+                        seg[ox0..ox1].copy_from_slice(&plane[start..start + (ox1 - ox0)]);
+                    }
                 }
-                seg[..ox0].fill(0.0);
-                seg[ox1..].fill(0.0);
-                let start = ((oy as isize + dy) as usize) * wq + (ox0 as isize + dx) as usize;
-                seg[ox0..ox1].copy_from_slice(&plane[start..start + (ox1 - ox0)]);
             }
         }
+        debug_assert_eq!(k * k * self.c, self.rows());
     }
 
     /// Adds every entry of `col` (`rows() x cols()`) onto its position in one
-    /// sample `x` (`c x h x w`); padding entries are dropped. Accumulates into
-    /// stride phases first, as [`Self::im2col`].
-    pub fn col2im(&self, col: &[f32], x: &mut [f32]) {
+    /// sample `x` (`c x h x w`); padding entries are dropped (and set to 0 in
+    /// `col`, which is why it is `&mut`). Accumulates into stride phases
+    /// first, as [`Self::im2col`].
+    pub fn col2im(&self, col: &mut [f32], x: &mut [f32]) {
         let x = &mut x[..self.input_len()];
         if self.s == 1 {
             self.col2im_phased(col, x);
@@ -177,23 +233,44 @@ impl Geometry {
         }
     }
 
-    fn col2im_phased(&self, col: &[f32], ph: &mut [f32]) {
-        let (k, s, wo, n) = (self.k, self.s, self.wo, self.cols());
+    fn col2im_phased(&self, col: &mut [f32], ph: &mut [f32]) {
+        let (s, wo, n) = (self.s, self.wo, self.cols());
         let (hq, wq) = (self.phase_len(self.h), self.phase_len(self.w));
-        let col = &col[..self.rows() * n];
-        for (r, row) in col.chunks_exact(n).enumerate() {
-            let (ci, ky, kx) = (r / (k * k), (r / k) % k, r % k);
-            let (qy, dy, oy0, oy1) = self.tap(ky, self.h, self.ho);
-            let (qx, dx, ox0, ox1) = self.tap(kx, self.w, wo);
-            if ox0 == ox1 {
-                continue;
-            }
-            let plane = &mut ph[((ci * s + qy) * s + qx) * hq * wq..][..hq * wq];
-            for oy in oy0..oy1 {
-                let seg = &row[oy * wo + ox0..oy * wo + ox1];
-                let start = ((oy as isize + dy) as usize) * wq + (ox0 as isize + dx) as usize;
-                for (d, v) in plane[start..start + seg.len()].iter_mut().zip(seg) {
-                    *d += *v;
+        let (ty, tx) = self.taps();
+        let col = &mut col[..self.rows() * n];
+        let mut rows = col.chunks_exact_mut(n);
+        for ci in 0..self.c {
+            for &(qy, dy, oy0, oy1) in &ty {
+                for &(qx, dx, ox0, ox1) in &tx {
+                    let Some(row) = rows.next() else { return };
+                    if oy0 == oy1 || ox0 == ox1 {
+                        continue;
+                    }
+                    let plane = &mut ph[((ci * s + qy) * s + qx) * hq * wq..][..hq * wq];
+                    let off = dy * wq as isize + dx;
+                    if wq == wo {
+                        // The adjoint of im2col's contiguous copy: drop the
+                        // entries outside ox0..ox1, then one contiguous add.
+                        if ox0 > 0 || ox1 < wo {
+                            for seg in row[oy0 * wo..oy1 * wo].chunks_exact_mut(wo) {
+                                seg[..ox0].fill(0.0);
+                                seg[ox1..].fill(0.0);
+                            }
+                        }
+                        let (lo, hi) = (oy0 * wo + ox0, (oy1 - 1) * wo + ox1);
+                        let dst = (lo as isize + off) as usize;
+                        for (d, v) in plane[dst..dst + (hi - lo)].iter_mut().zip(&row[lo..hi]) {
+                            *d += *v;
+                        }
+                        continue;
+                    }
+                    for oy in oy0..oy1 {
+                        let seg = &row[oy * wo + ox0..oy * wo + ox1];
+                        let start = ((oy * wq + ox0) as isize + off) as usize;
+                        for (d, v) in plane[start..start + seg.len()].iter_mut().zip(seg) {
+                            *d += *v;
+                        }
+                    }
                 }
             }
         }
@@ -239,19 +316,25 @@ mod tests {
             (2, 9, 3, 1, 1),
             (1, 5, 5, 3, 2),
             (2, 6, 2, 2, 0),
+            (3, 10, 4, 2, 1),
+            (2, 4, 4, 2, 1),
+            (1, 2, 4, 2, 1),
+            (2, 9, 4, 2, 1),
         ] {
-            let g = Geometry::conv(c, h, h + 1, k, s, p).unwrap();
-            let x: Vec<f32> = (0..g.input_len()).map(|_| rng.normal() as f32).collect();
-            let mut col = vec![f32::NAN; g.rows() * g.cols()];
-            g.im2col(&x, &mut col);
-            assert_eq!(col, reference(&g, &x), "{g:?}");
-            // <im2col(x), y> == <x, col2im(y)>
-            let y: Vec<f32> = (0..col.len()).map(|_| rng.normal() as f32).collect();
-            let mut xt = vec![0.0; x.len()];
-            g.col2im(&y, &mut xt);
-            let lhs: f64 = col.iter().zip(&y).map(|(a, b)| (a * b) as f64).sum();
-            let rhs: f64 = x.iter().zip(&xt).map(|(a, b)| (a * b) as f64).sum();
-            assert!((lhs - rhs).abs() < 1e-3 * (1.0 + lhs.abs()), "{g:?}");
+            for w in [h, h + 1] {
+                let g = Geometry::conv(c, h, w, k, s, p).unwrap();
+                let x: Vec<f32> = (0..g.input_len()).map(|_| rng.normal() as f32).collect();
+                let mut col = vec![f32::NAN; g.rows() * g.cols()];
+                g.im2col(&x, &mut col);
+                assert_eq!(col, reference(&g, &x), "{g:?}");
+                // <im2col(x), y> == <x, col2im(y)>
+                let y: Vec<f32> = (0..col.len()).map(|_| rng.normal() as f32).collect();
+                let mut xt = vec![0.0; x.len()];
+                g.col2im(&mut y.clone(), &mut xt);
+                let lhs: f64 = col.iter().zip(&y).map(|(a, b)| (a * b) as f64).sum();
+                let rhs: f64 = x.iter().zip(&xt).map(|(a, b)| (a * b) as f64).sum();
+                assert!((lhs - rhs).abs() < 1e-3 * (1.0 + lhs.abs()), "{g:?}");
+            }
         }
     }
 
