@@ -5,7 +5,7 @@
 //! `x [B, Ci, H, W]`, `weight [Co, Ci, k, k]`, `bias [Co]` ->
 //! `y [B, Co, Ho, Wo]`, `Ho = (H + 2p - k) / s + 1`; `y = relu?(conv(x) + bias)`.
 //!
-//! Kernel, per sample (samples split over rayon's threads):
+//! Kernel, per sample (samples split over the threads, [`super::cpu::par_ranges_mut`]):
 //! forward `col = im2col(x_b)` `[Ci k k, Ho Wo]`, `y_b = W [Co, Ci k k] col + bias`
 //! (one GEMM, bias pre-filled into the output), ReLU in place.
 //! Backward in one pass from the saved output: `g = grad * (y > 0)`,
@@ -17,12 +17,12 @@
 //! [`conv2d`] falls back to candle's own ops for other devices and dtypes.
 
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 
 use super::cpu::{
-    batch_ranges, f32_slice, fill_bias, relu_grad_and_bias, relu_in_place, tensor_f32, with_scratch,
+    f32_slice, fill_bias, par_ranges_mut, relu_grad_and_bias, relu_in_place, tensor_f32,
+    threads_per_sample, with_scratch,
 };
-use super::gemm::{matmul, Mat};
+use super::gemm::{matmul_threads, Mat};
 use super::im2col::Geometry;
 
 /// `relu?(conv2d(x, weight) + bias)`, trainable. Custom kernel for contiguous
@@ -114,10 +114,12 @@ impl Conv2dOp {
 /// Forward of one sample: `y_b [Co, Ho Wo]`.
 fn forward_sample(d: &Dims, relu: bool, x_b: &[f32], w: &[f32], bias: &[f32], y_b: &mut [f32]) {
     let (kk, n) = (d.g.rows(), d.g.cols());
+    let threads = threads_per_sample(d.b);
     with_scratch([kk * n], |[col]| {
         d.g.im2col(x_b, col);
         fill_bias(y_b, bias, n);
-        matmul(y_b, Mat::rows(w, d.co, kk), Mat::rows(col, kk, n), true);
+        let (w, col) = (Mat::rows(w, d.co, kk), Mat::rows(col, kk, n));
+        matmul_threads(y_b, w, col, true, threads);
     });
     if relu {
         relu_in_place(y_b);
@@ -143,10 +145,14 @@ impl CustomOp3 for Conv2dOp {
         let w = f32_slice(s2, l2, NAME, "weight")?;
         let bias = f32_slice(s3, l3, NAME, "bias")?;
         let per_out = d.co * d.g.cols();
+        let per_in = d.g.input_len();
         let mut y = vec![0.0f32; d.b * per_out];
-        y.par_chunks_mut(per_out)
-            .zip(x.par_chunks(d.g.input_len()))
-            .for_each(|(y_b, x_b)| forward_sample(&d, self.relu, x_b, w, bias, y_b));
+        par_ranges_mut(d.b, &mut y, per_out, |range, part| {
+            for (y_b, i) in part.chunks_exact_mut(per_out).zip(range) {
+                let x_b = &x[i * per_in..(i + 1) * per_in];
+                forward_sample(&d, self.relu, x_b, w, bias, y_b);
+            }
+        });
         Ok((CpuStorage::F32(y), Shape::from((d.b, d.co, d.g.ho, d.g.wo))))
     }
 
@@ -228,42 +234,33 @@ impl CustomOp3 for Conv2dBackward {
         let dw_len = d.co * kk;
         let mut out = vec![0.0f32; dx_len + dw_len + d.co];
         let (dx_all, dwb) = out.split_at_mut(dx_len);
-        let ranges = batch_ranges(d.b);
-        // One (dx chunk, range) per thread; each returns its dW/db partial.
-        let mut dx_chunks: Vec<&mut [f32]> = Vec::with_capacity(ranges.len());
-        let mut rest = dx_all;
-        for r in &ranges {
-            let len = if self.need_dx { r.len() * per_in } else { 0 };
-            let (head, tail) = std::mem::take(&mut rest).split_at_mut(len);
-            dx_chunks.push(head);
-            rest = tail;
-        }
         let relu = self.op.relu;
-        let partials: Vec<Vec<f32>> = dx_chunks
-            .into_par_iter()
-            .zip(ranges.into_par_iter())
-            .map(|(dx_chunk, range)| {
-                let mut acc = vec![0.0f32; dw_len + d.co];
-                let (dw, db) = acc.split_at_mut(dw_len);
-                with_scratch([kk * n, per_out, kk * n], |[col, g, dcol]| {
-                    for (j, i) in range.enumerate() {
-                        let x_b = &x[i * per_in..(i + 1) * per_in];
-                        let o = i * per_out..(i + 1) * per_out;
-                        relu_grad_and_bias(&gy[o.clone()], &y[o], relu, n, g, db);
-                        d.g.im2col(x_b, col);
-                        // dW [Co, kk] += g [Co, n] * col^T [n, kk]
-                        matmul(dw, Mat::rows(g, d.co, n), Mat::cols(col, n, kk), true);
-                        if self.need_dx {
-                            // dcol [kk, n] = W^T [kk, Co] * g [Co, n]
-                            matmul(dcol, Mat::cols(&w, kk, d.co), Mat::rows(g, d.co, n), false);
-                            let dx_b = &mut dx_chunk[j * per_in..(j + 1) * per_in];
-                            d.g.col2im(dcol, dx_b);
-                        }
+        let threads = threads_per_sample(d.b);
+        // One dx part per range of samples; each returns its dW/db partial.
+        let dx_per = if self.need_dx { per_in } else { 0 };
+        let partials: Vec<Vec<f32>> = par_ranges_mut(d.b, dx_all, dx_per, |range, dx_chunk| {
+            let mut acc = vec![0.0f32; dw_len + d.co];
+            let (dw, db) = acc.split_at_mut(dw_len);
+            with_scratch([kk * n, per_out, kk * n], |[col, g, dcol]| {
+                for (j, i) in range.enumerate() {
+                    let x_b = &x[i * per_in..(i + 1) * per_in];
+                    let o = i * per_out..(i + 1) * per_out;
+                    relu_grad_and_bias(&gy[o.clone()], &y[o], relu, n, g, db);
+                    d.g.im2col(x_b, col);
+                    // dW [Co, kk] += g [Co, n] * col^T [n, kk]
+                    let (gm, colt) = (Mat::rows(g, d.co, n), Mat::cols(col, n, kk));
+                    matmul_threads(dw, gm, colt, true, threads);
+                    if self.need_dx {
+                        // dcol [kk, n] = W^T [kk, Co] * g [Co, n]
+                        let (wt, gm) = (Mat::cols(&w, kk, d.co), Mat::rows(g, d.co, n));
+                        matmul_threads(dcol, wt, gm, false, threads);
+                        let dx_b = &mut dx_chunk[j * per_in..(j + 1) * per_in];
+                        d.g.col2im(dcol, dx_b);
                     }
-                });
-                acc
-            })
-            .collect();
+                }
+            });
+            acc
+        });
         for p in &partials {
             for (a, v) in dwb.iter_mut().zip(p) {
                 *a += v;

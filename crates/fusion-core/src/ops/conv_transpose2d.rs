@@ -17,12 +17,12 @@
 //! dtypes.
 
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 
 use super::cpu::{
-    batch_ranges, f32_slice, fill_bias, relu_grad_and_bias, relu_in_place, tensor_f32, with_scratch,
+    f32_slice, fill_bias, par_ranges_mut, relu_grad_and_bias, relu_in_place, tensor_f32,
+    threads_per_sample, with_scratch,
 };
-use super::gemm::{matmul, Mat};
+use super::gemm::{matmul_threads, Mat};
 use super::im2col::Geometry;
 
 /// `relu?(conv_transpose2d(x, weight) + bias)`, trainable. Custom kernel for
@@ -135,24 +135,22 @@ impl CustomOp3 for ConvTranspose2dOp {
         let per_out = d.g.input_len();
         let plane = d.g.h * d.g.w;
         let mut y = vec![0.0f32; d.b * per_out];
-        y.par_chunks_mut(per_out)
-            .zip(x.par_chunks(per_in))
-            .for_each(|(y_b, x_b)| {
+        let threads = threads_per_sample(d.b);
+        par_ranges_mut(d.b, &mut y, per_out, |range, part| {
+            for (y_b, i) in part.chunks_exact_mut(per_out).zip(range) {
+                let x_b = &x[i * per_in..(i + 1) * per_in];
                 with_scratch([rows * n], |[col]| {
                     // col [Co k k, H W] = W^T [Co k k, Ci] * x_b [Ci, H W]
-                    matmul(
-                        col,
-                        Mat::cols(w, rows, d.ci),
-                        Mat::rows(x_b, d.ci, n),
-                        false,
-                    );
+                    let (wt, x_b) = (Mat::cols(w, rows, d.ci), Mat::rows(x_b, d.ci, n));
+                    matmul_threads(col, wt, x_b, false, threads);
                     fill_bias(y_b, bias, plane);
                     d.g.col2im(col, y_b);
                 });
                 if self.relu {
                     relu_in_place(y_b);
                 }
-            });
+            }
+        });
         Ok((CpuStorage::F32(y), Shape::from((d.b, d.g.c, d.g.h, d.g.w))))
     }
 
@@ -235,45 +233,31 @@ impl CustomOp3 for ConvTranspose2dBackward {
         let dw_len = d.ci * rows;
         let mut out = vec![0.0f32; dx_len + dw_len + co];
         let (dx_all, dwb) = out.split_at_mut(dx_len);
-        let ranges = batch_ranges(d.b);
-        let mut dx_chunks: Vec<&mut [f32]> = Vec::with_capacity(ranges.len());
-        let mut rest = dx_all;
-        for r in &ranges {
-            let len = if self.need_dx { r.len() * per_in } else { 0 };
-            let (head, tail) = std::mem::take(&mut rest).split_at_mut(len);
-            dx_chunks.push(head);
-            rest = tail;
-        }
         let relu = self.op.relu;
-        let partials: Vec<Vec<f32>> = dx_chunks
-            .into_par_iter()
-            .zip(ranges.into_par_iter())
-            .map(|(dx_chunk, range)| {
-                let mut acc = vec![0.0f32; dw_len + co];
-                let (dw, db) = acc.split_at_mut(dw_len);
-                with_scratch([per_out, rows * n], |[g, dcol]| {
-                    for (j, i) in range.enumerate() {
-                        let x_b = &x[i * per_in..(i + 1) * per_in];
-                        let o = i * per_out..(i + 1) * per_out;
-                        relu_grad_and_bias(&gy[o.clone()], &y[o], relu, plane, g, db);
-                        d.g.im2col(g, dcol);
-                        // dW [Ci, Co k k] += x_b [Ci, H W] * dcol^T [H W, Co k k]
-                        matmul(dw, Mat::rows(x_b, d.ci, n), Mat::cols(dcol, n, rows), true);
-                        if self.need_dx {
-                            // dx_b [Ci, H W] = W [Ci, Co k k] * dcol [Co k k, H W]
-                            let dx_b = &mut dx_chunk[j * per_in..(j + 1) * per_in];
-                            matmul(
-                                dx_b,
-                                Mat::rows(&w, d.ci, rows),
-                                Mat::rows(dcol, rows, n),
-                                false,
-                            );
-                        }
+        let threads = threads_per_sample(d.b);
+        let dx_per = if self.need_dx { per_in } else { 0 };
+        let partials: Vec<Vec<f32>> = par_ranges_mut(d.b, dx_all, dx_per, |range, dx_chunk| {
+            let mut acc = vec![0.0f32; dw_len + co];
+            let (dw, db) = acc.split_at_mut(dw_len);
+            with_scratch([per_out, rows * n], |[g, dcol]| {
+                for (j, i) in range.enumerate() {
+                    let x_b = &x[i * per_in..(i + 1) * per_in];
+                    let o = i * per_out..(i + 1) * per_out;
+                    relu_grad_and_bias(&gy[o.clone()], &y[o], relu, plane, g, db);
+                    d.g.im2col(g, dcol);
+                    // dW [Ci, Co k k] += x_b [Ci, H W] * dcol^T [H W, Co k k]
+                    let (xm, dcolt) = (Mat::rows(x_b, d.ci, n), Mat::cols(dcol, n, rows));
+                    matmul_threads(dw, xm, dcolt, true, threads);
+                    if self.need_dx {
+                        // dx_b [Ci, H W] = W [Ci, Co k k] * dcol [Co k k, H W]
+                        let dx_b = &mut dx_chunk[j * per_in..(j + 1) * per_in];
+                        let (wm, dcolm) = (Mat::rows(&w, d.ci, rows), Mat::rows(dcol, rows, n));
+                        matmul_threads(dx_b, wm, dcolm, false, threads);
                     }
-                });
-                acc
-            })
-            .collect();
+                }
+            });
+            acc
+        });
         for p in &partials {
             for (a, v) in dwb.iter_mut().zip(p) {
                 *a += v;

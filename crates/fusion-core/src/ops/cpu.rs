@@ -1,7 +1,8 @@
 //! Glue shared by the CPU convolution kernels: contiguous f32 views of candle
-//! storages, per-thread scratch buffers, and the batch split over rayon threads.
+//! storages, per-thread scratch buffers, and the batch split over rayon's threads.
 
 use std::cell::RefCell;
+use std::ops::Range;
 
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, Layout, Result, Storage, Tensor};
@@ -59,41 +60,64 @@ pub fn with_scratch<R, const N: usize>(
     r
 }
 
-/// Splits `0..n` samples into at most one contiguous range per rayon thread.
-pub fn batch_ranges(n: usize) -> Vec<std::ops::Range<usize>> {
-    let parts = rayon::current_num_threads().clamp(1, n.max(1));
+/// Threads the kernels split their work over: rayon's global pool
+/// (`RAYON_NUM_THREADS`). Tried and measured worse: candle's own barrier
+/// pool, whose threads spin instead of sleeping while they wait (on a loaded
+/// 2-core machine the depth step at 2 threads ran at half the speed;
+/// docs/performance.md).
+pub fn pool_threads() -> usize {
+    rayon::current_num_threads()
+}
+
+/// Splits `0..n` samples into at most one contiguous range per pool thread.
+pub fn batch_ranges(n: usize) -> Vec<Range<usize>> {
+    let parts = pool_threads().clamp(1, n.max(1));
     let per = n.div_ceil(parts).max(1);
     (0..n).step_by(per).map(|a| a..(a + per).min(n)).collect()
 }
 
+/// Threads each sample's products may use: the threads left over when a
+/// batch of `n` has fewer samples than threads (batch-1 inference), else 1.
+/// Those products use `gemm`'s own split over rayon's pool.
+pub fn threads_per_sample(n: usize) -> usize {
+    (pool_threads() / n.max(1)).max(1)
+}
+
 /// Runs `f` on each range of [`batch_ranges`]`(n)` in parallel; the results
 /// come back in range order (so reductions over them are deterministic).
-pub fn par_ranges<T: Send>(n: usize, f: impl Fn(std::ops::Range<usize>) -> T + Sync) -> Vec<T> {
-    use rayon::prelude::*;
-    batch_ranges(n).into_par_iter().map(&f).collect()
+pub fn par_ranges<T: Send>(n: usize, f: impl Fn(Range<usize>) -> T + Sync) -> Vec<T> {
+    par_ranges_mut::<T, u8>(n, &mut [], 0, |r, _| f(r))
 }
 
 /// As [`par_ranges`], with each range's own part of `out` (`per` elements per
-/// item, `out.len() >= n * per`; `per = 0` gives empty parts).
-pub fn par_ranges_mut<T: Send>(
+/// item, `out.len() >= n * per`; `per = 0` gives empty parts). A single
+/// range runs on the calling thread.
+pub fn par_ranges_mut<T: Send, E: Send>(
     n: usize,
-    out: &mut [f32],
+    out: &mut [E],
     per: usize,
-    f: impl Fn(std::ops::Range<usize>, &mut [f32]) -> T + Sync,
+    f: impl Fn(Range<usize>, &mut [E]) -> T + Sync,
 ) -> Vec<T> {
-    use rayon::prelude::*;
     let ranges = batch_ranges(n);
-    let mut parts: Vec<&mut [f32]> = Vec::with_capacity(ranges.len());
+    let mut parts: Vec<&mut [E]> = Vec::with_capacity(ranges.len());
     let mut rest = out;
     for r in &ranges {
         let (head, tail) = std::mem::take(&mut rest).split_at_mut(r.len() * per);
         parts.push(head);
         rest = tail;
     }
+    if ranges.len() <= 1 {
+        return ranges
+            .into_iter()
+            .zip(parts)
+            .map(|(r, p)| f(r, p))
+            .collect();
+    }
+    use rayon::prelude::*;
     ranges
         .into_par_iter()
         .zip(parts.into_par_iter())
-        .map(|(r, part)| f(r, part))
+        .map(|(r, p)| f(r, p))
         .collect()
 }
 
@@ -176,6 +200,25 @@ mod tests {
             let v: Vec<f32> = (0..n).map(|i| i as f32).collect();
             assert_eq!(lane_sum(&v), (n * n.saturating_sub(1) / 2) as f32, "{n}");
         }
+    }
+
+    #[test]
+    fn par_ranges_return_in_order_with_their_parts() {
+        let mut out = vec![0u32; 2 * 7];
+        let got = par_ranges_mut(7, &mut out, 2, |r, part| {
+            for (v, i) in part.chunks_exact_mut(2).zip(r.clone()) {
+                v.fill(i as u32);
+            }
+            r
+        });
+        let flat: Vec<usize> = got.into_iter().flatten().collect();
+        assert_eq!(flat, (0..7).collect::<Vec<_>>());
+        assert_eq!(out, [0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5, 6, 6]);
+        // Nested calls run inline.
+        let sums = par_ranges(4, |r| {
+            par_ranges(3, |q| q.len()).iter().sum::<usize>() * r.len()
+        });
+        assert_eq!(sums.iter().sum::<usize>(), 12);
     }
 
     #[test]

@@ -4,8 +4,11 @@
 //! `gemm` is built with its `x86-v4` feature (workspace `Cargo.toml`), so it
 //! picks its AVX-512 micro-kernels at run time when the CPU has them
 //! (`is_x86_feature_detected!("avx512f")` inside `gemm`), else FMA/AVX2, else
-//! scalar. The kernels here call it single-threaded: the convolutions split the
-//! batch over rayon's threads instead, which suits their many small products.
+//! scalar. The kernels mostly call it single-threaded: the convolutions split
+//! the batch over rayon's threads instead (`super::cpu::par_ranges_mut`), which suits their many small
+//! products; with fewer samples than threads (batch-1 inference) they give
+//! each product the spare threads ([`matmul_threads`], `gemm`'s own split,
+//! which it skips for small products).
 
 /// A read-only matrix view over a contiguous buffer: element `(i, j)` is
 /// `data[i * rs + j * cs]`. Built only through [`Mat::rows`] and [`Mat::cols`],
@@ -50,6 +53,17 @@ impl<'a> Mat<'a> {
 /// `accumulate` adds to `dst`'s values; otherwise they are overwritten (and may
 /// be anything, NaN included).
 pub fn matmul(dst: &mut [f32], lhs: Mat<'_>, rhs: Mat<'_>, accumulate: bool) {
+    matmul_threads(dst, lhs, rhs, accumulate, 1)
+}
+
+/// [`matmul`] split over up to `threads` of rayon's threads (1: this thread only).
+pub fn matmul_threads(
+    dst: &mut [f32],
+    lhs: Mat<'_>,
+    rhs: Mat<'_>,
+    accumulate: bool,
+    threads: usize,
+) {
     let (m, k, n) = (lhs.m, lhs.n, rhs.n);
     assert_eq!(rhs.m, k, "gemm: inner dimensions {k} and {}", rhs.m);
     assert!(dst.len() >= m * n, "gemm: dst {} < {m}x{n}", dst.len());
@@ -88,7 +102,11 @@ pub fn matmul(dst: &mut [f32], lhs: Mat<'_>, rhs: Mat<'_>, accumulate: bool) {
             false,
             false,
             false,
-            gemm::Parallelism::None,
+            if threads > 1 {
+                gemm::Parallelism::Rayon(threads)
+            } else {
+                gemm::Parallelism::None
+            },
         )
     }
 }
@@ -120,7 +138,13 @@ mod tests {
     #[test]
     fn matches_a_naive_product_in_every_layout() {
         let mut rng = fusion_sim::Rng::new(1);
-        for (m, k, n) in [(5, 25, 37), (1, 1, 1), (17, 3, 64), (64, 130, 9)] {
+        for (m, k, n) in [
+            (5, 25, 37),
+            (1, 1, 1),
+            (17, 3, 64),
+            (64, 130, 9),
+            (128, 300, 256),
+        ] {
             let a: Vec<f32> = (0..m * k).map(|_| rng.normal() as f32).collect();
             let b: Vec<f32> = (0..k * n).map(|_| rng.normal() as f32).collect();
             let want = naive(&a, &b, m, k, n);
@@ -135,9 +159,12 @@ mod tests {
                 matmul(&mut got, lhs, rhs, false);
                 let mut acc = vec![1.0; m * n];
                 matmul(&mut acc, lhs, rhs, true);
+                let mut par = vec![f32::NAN; m * n];
+                matmul_threads(&mut par, lhs, rhs, false, 2);
                 for i in 0..m * n {
                     assert!((got[i] - want[i]).abs() < 1e-4, "{m}x{k}x{n} [{i}]");
                     assert!((acc[i] - want[i] - 1.0).abs() < 1e-4, "{m}x{k}x{n} [{i}]");
+                    assert!((par[i] - want[i]).abs() < 1e-4, "{m}x{k}x{n} [{i}]");
                 }
             }
         }

@@ -19,7 +19,8 @@ use candle_core::backend::BackendStorage;
 use candle_core::{
     bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, WithDType,
 };
-use rayon::prelude::*;
+
+use super::cpu::par_ranges_mut;
 
 /// Max-pool of the paper's depth net: kernel 2, stride 2.
 pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
@@ -91,15 +92,16 @@ impl MaxPool2d {
             (w - self.kernel) / self.stride + 1,
         );
         let mut out = vec![T::ZERO; b * c * ho * wo];
-        out.par_chunks_mut(ho * wo)
-            .zip(x.par_chunks(h * w))
-            .for_each(|(o, plane)| {
+        par_ranges_mut(b * c, &mut out, ho * wo, |planes, part| {
+            for (o, p) in part.chunks_exact_mut(ho * wo).zip(planes) {
+                let plane = &x[p * h * w..(p + 1) * h * w];
                 for oy in 0..ho {
                     for ox in 0..wo {
                         o[oy * wo + ox] = plane[self.argmax(plane, w, oy, ox)];
                     }
                 }
-            });
+            }
+        });
         out
     }
 
@@ -110,18 +112,18 @@ impl MaxPool2d {
             (w - self.kernel) / self.stride + 1,
         );
         let mut grad_in = vec![T::ZERO; b * c * h * w];
-        grad_in
-            .par_chunks_mut(h * w)
-            .zip(x.par_chunks(h * w))
-            .zip(grad_out.par_chunks(ho * wo))
-            .for_each(|((gi, plane), go)| {
+        par_ranges_mut(b * c, &mut grad_in, h * w, |planes, part| {
+            for (gi, p) in part.chunks_exact_mut(h * w).zip(planes) {
+                let plane = &x[p * h * w..(p + 1) * h * w];
+                let go = &grad_out[p * ho * wo..(p + 1) * ho * wo];
                 for oy in 0..ho {
                     for ox in 0..wo {
                         let idx = self.argmax(plane, w, oy, ox);
                         gi[idx] += go[oy * wo + ox];
                     }
                 }
-            });
+            }
+        });
         grad_in
     }
 }
