@@ -95,6 +95,10 @@ impl MaxPool2d {
         par_ranges_mut(b * c, &mut out, ho * wo, |planes, part| {
             for (o, p) in part.chunks_exact_mut(ho * wo).zip(planes) {
                 let plane = &x[p * h * w..(p + 1) * h * w];
+                if self.kernel == 2 && self.stride == 2 {
+                    fwd_plane_2x2(plane, w, ho, wo, o);
+                    continue;
+                }
                 for oy in 0..ho {
                     for ox in 0..wo {
                         o[oy * wo + ox] = plane[self.argmax(plane, w, oy, ox)];
@@ -116,6 +120,10 @@ impl MaxPool2d {
             for (gi, p) in part.chunks_exact_mut(h * w).zip(planes) {
                 let plane = &x[p * h * w..(p + 1) * h * w];
                 let go = &grad_out[p * ho * wo..(p + 1) * ho * wo];
+                if self.kernel == 2 && self.stride == 2 {
+                    bwd_plane_2x2(plane, go, w, ho, wo, gi);
+                    continue;
+                }
                 for oy in 0..ho {
                     for ox in 0..wo {
                         let idx = self.argmax(plane, w, oy, ox);
@@ -125,6 +133,66 @@ impl MaxPool2d {
             }
         });
         grad_in
+    }
+}
+
+/// Position (0..4, row-major) of the maximum of a 2x2 window `[a0 a1; b0 b1]`,
+/// with [`MaxPool2d::argmax`]'s rules: first maximum wins, a NaN counts as
+/// the maximum (the last NaN, as there).
+#[inline(always)]
+fn argmax4<T: num_like::Float>(v: [T; 4]) -> (usize, T) {
+    let (mut best, mut best_v) = (0, v[0]);
+    for (i, &x) in v.iter().enumerate().skip(1) {
+        if x > best_v || x.is_nan_() {
+            best = i;
+            best_v = x;
+        }
+    }
+    (best, best_v)
+}
+
+/// Kernel 2, stride 2 forward of one plane (the depth net's pools): two
+/// input rows per output row, no index arithmetic per window.
+fn fwd_plane_2x2<T: num_like::Float>(plane: &[T], w: usize, ho: usize, wo: usize, o: &mut [T]) {
+    for (oy, orow) in o.chunks_exact_mut(wo).enumerate().take(ho) {
+        let r0 = &plane[2 * oy * w..][..2 * wo];
+        let r1 = &plane[(2 * oy + 1) * w..][..2 * wo];
+        for ((ov, a), b) in orow
+            .iter_mut()
+            .zip(r0.chunks_exact(2))
+            .zip(r1.chunks_exact(2))
+        {
+            *ov = argmax4([a[0], a[1], b[0], b[1]]).1;
+        }
+    }
+}
+
+/// Kernel 2, stride 2 backward of one plane: each output's gradient goes to
+/// its window's argmax (`gi` starts at zero; windows do not overlap).
+fn bwd_plane_2x2<T: num_like::Float>(
+    plane: &[T],
+    go: &[T],
+    w: usize,
+    ho: usize,
+    wo: usize,
+    gi: &mut [T],
+) {
+    for (oy, grow) in go.chunks_exact(wo).enumerate().take(ho) {
+        let r0 = &plane[2 * oy * w..][..2 * wo];
+        let r1 = &plane[(2 * oy + 1) * w..][..2 * wo];
+        let (top, bottom) = gi[2 * oy * w..(2 * oy + 2) * w].split_at_mut(w);
+        let windows = r0.chunks_exact(2).zip(r1.chunks_exact(2));
+        let outs = top[..2 * wo]
+            .chunks_exact_mut(2)
+            .zip(bottom[..2 * wo].chunks_exact_mut(2));
+        for (((a, b), (t, u)), &g) in windows.zip(outs).zip(grow) {
+            let (i, _) = argmax4([a[0], a[1], b[0], b[1]]);
+            let pick = |j: usize| if i == j { g } else { T::ZERO };
+            t[0] = pick(0);
+            t[1] = pick(1);
+            u[0] = pick(2);
+            u[1] = pick(3);
+        }
     }
 }
 
@@ -348,6 +416,42 @@ mod tests {
         assert_eq!(total, 24.0);
         let ones = gx.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert!(ones.iter().all(|&v| v == 0.0 || v == 1.0));
+    }
+
+    #[test]
+    fn kernel_2x2_fast_path_matches_the_general_window_loop() {
+        // Few distinct values (ties) and some NaNs, odd and even sizes.
+        let mut rng = fusion_sim::Rng::new(8);
+        let op = MaxPool2d::new(2, 2).unwrap();
+        for (h, w) in [(62, 62), (31, 31), (7, 7), (5, 8), (2, 3)] {
+            let x: Vec<f32> = (0..2 * h * w)
+                .map(|_| match rng.below(20) {
+                    0 => f32::NAN,
+                    v => (v % 4) as f32,
+                })
+                .collect();
+            let (ho, wo) = op.out_size(h, w).unwrap();
+            let g: Vec<f32> = (0..2 * ho * wo).map(|i| i as f32 + 1.0).collect();
+            let (y, gx) = (
+                op.fwd_plane(&x, [1, 2, h, w]),
+                op.bwd_plane(&x, &g, [1, 2, h, w]),
+            );
+            let (mut y_ref, mut gx_ref) = (vec![0f32; y.len()], vec![0f32; x.len()]);
+            for p in 0..2 {
+                let plane = &x[p * h * w..(p + 1) * h * w];
+                for oy in 0..ho {
+                    for ox in 0..wo {
+                        let i = op.argmax(plane, w, oy, ox);
+                        y_ref[(p * ho + oy) * wo + ox] = plane[i];
+                        gx_ref[p * h * w + i] += g[(p * ho + oy) * wo + ox];
+                    }
+                }
+            }
+            let same =
+                |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(u, v)| u.to_bits() == v.to_bits());
+            assert!(same(&y, &y_ref), "forward {h}x{w}");
+            assert!(same(&gx, &gx_ref), "backward {h}x{w}");
+        }
     }
 
     #[test]
