@@ -81,6 +81,120 @@ impl AdamWConfig {
     }
 }
 
+/// Whether the fused update applies: f32 tensors on the CPU (the gradient
+/// may have any layout; it is made contiguous).
+fn in_place(ts: &[&Tensor]) -> bool {
+    ts.iter()
+        .all(|t| t.device().is_cpu() && t.dtype() == candle_core::DType::F32)
+}
+
+/// The constants of one step, as the f32 values candle's ops use (a tensor
+/// times an `f64` is candle's `affine(mul, 0)` in the tensor's dtype).
+#[derive(Debug, Clone, Copy)]
+struct Update {
+    b1: f32,
+    b1c: f32,
+    b2: f32,
+    b2c: f32,
+    scale_m: f32,
+    scale_v: f32,
+    decay: f32,
+    eps: f32,
+    lr: f32,
+}
+
+/// `next_m` (`square = false`) or `next_v` of one element, as candle computes it.
+#[inline(always)]
+fn moment(old: f32, g: f32, beta: f32, beta_c: f32, square: bool) -> f32 {
+    let g = if square { g * g } else { g };
+    (old * beta + 0.0) + (g * beta_c + 0.0)
+}
+
+/// Contiguous element range of a layout of `n` elements.
+fn dense(l: &candle_core::Layout, n: usize) -> candle_core::Result<std::ops::Range<usize>> {
+    match l.contiguous_offsets() {
+        Some((a, b)) if b - a == n => Ok(a..b),
+        _ => candle_core::bail!("adamw: fused update needs contiguous tensors of one size"),
+    }
+}
+
+/// The variable's update in place, `theta <- f(theta, m, v, g)` with the old
+/// moments and the (contiguous) gradient held by the op: element by element
+/// the same f32 operations in the same order as the tensor path in
+/// [`AdamW::step`] (`+ 0.0` and `* 1.0` are candle's affine terms), so both
+/// give the same bits.
+struct UpdateOp(Update, Tensor);
+
+/// One moment in place: `m <- b m + (1 - b) g` (or `g^2`); `(b, 1 - b, square)`.
+struct MomentOp(f32, f32, bool);
+
+impl candle_core::InplaceOp2 for MomentOp {
+    fn name(&self) -> &'static str {
+        "fusion-adamw-moment"
+    }
+
+    fn cpu_fwd(
+        &self,
+        m: &mut candle_core::CpuStorage,
+        lm: &candle_core::Layout,
+        g: &candle_core::CpuStorage,
+        lg: &candle_core::Layout,
+    ) -> candle_core::Result<()> {
+        use candle_core::CpuStorage;
+        let (CpuStorage::F32(m), CpuStorage::F32(g)) = (m, g) else {
+            candle_core::bail!("adamw: fused update needs f32 CPU tensors")
+        };
+        let n = lm.shape().elem_count();
+        let (rm, rg) = (dense(lm, n)?, dense(lg, n)?);
+        let MomentOp(beta, beta_c, square) = *self;
+        for (mv, &gv) in m[rm].iter_mut().zip(&g[rg]) {
+            *mv = moment(*mv, gv, beta, beta_c, square);
+        }
+        Ok(())
+    }
+}
+
+impl candle_core::InplaceOp3 for UpdateOp {
+    fn name(&self) -> &'static str {
+        "fusion-adamw-update"
+    }
+
+    fn cpu_fwd(
+        &self,
+        theta: &mut candle_core::CpuStorage,
+        lt: &candle_core::Layout,
+        m: &candle_core::CpuStorage,
+        lm: &candle_core::Layout,
+        v: &candle_core::CpuStorage,
+        lv: &candle_core::Layout,
+    ) -> candle_core::Result<()> {
+        use candle_core::{bail, CpuStorage};
+        let u = self.0;
+        let (g, lg) = self.1.storage_and_layout();
+        let (
+            CpuStorage::F32(theta),
+            CpuStorage::F32(m),
+            CpuStorage::F32(v),
+            candle_core::Storage::Cpu(CpuStorage::F32(g)),
+        ) = (theta, m, v, &*g)
+        else {
+            bail!("adamw: fused update needs f32 CPU tensors")
+        };
+        let n = lt.shape().elem_count();
+        let (rt, rm, rv, rg) = (dense(lt, n)?, dense(lm, n)?, dense(lv, n)?, dense(lg, n)?);
+        let (m, v, g) = (&m[rm], &v[rv], &g[rg]);
+        for (((t, &mv), &vv), &gv) in theta[rt].iter_mut().zip(m).zip(v).zip(g) {
+            let next_m = moment(mv, gv, u.b1, u.b1c, false);
+            let next_v = moment(vv, gv, u.b2, u.b2c, true);
+            let m_hat = next_m * u.scale_m + 0.0;
+            let v_hat = next_v * u.scale_v + 0.0;
+            let adjusted = m_hat / (v_hat.sqrt() * 1.0 + u.eps);
+            *t = (*t * u.decay + 0.0) - (adjusted * u.lr + 0.0);
+        }
+        Ok(())
+    }
+}
+
 #[derive(Debug)]
 struct Slot {
     name: String,
@@ -174,10 +288,31 @@ impl AdamW {
         let scale_m = 1f64 / (1f64 - beta1.powi(t));
         let scale_v = 1f64 / (1f64 - beta2.powi(t));
         let lr_lambda = lr * weight_decay;
+        let update = Update {
+            b1: beta1 as f32,
+            b1c: (1.0 - beta1) as f32,
+            b2: beta2 as f32,
+            b2c: (1.0 - beta2) as f32,
+            scale_m: scale_m as f32,
+            scale_v: scale_v as f32,
+            decay: (1f64 - lr_lambda) as f32,
+            eps: eps as f32,
+            lr: lr as f32,
+        };
         for s in &self.slots {
             let Some(g) = grads.get(s.var.as_tensor()) else {
                 continue;
             };
+            if in_place(&[s.var.as_tensor(), s.m.as_tensor(), s.v.as_tensor(), g]) {
+                // In place, no temporaries: the variable from the old moments
+                // (its pass recomputes the new ones), then each moment.
+                let g = g.contiguous()?;
+                let (m, v) = (s.m.as_tensor(), s.v.as_tensor());
+                s.var.inplace_op3(m, v, &UpdateOp(update, g.clone()))?;
+                m.inplace_op2(&g, &MomentOp(update.b1, update.b1c, false))?;
+                v.inplace_op2(&g, &MomentOp(update.b2, update.b2c, true))?;
+                continue;
+            }
             // Same operations, in the same order, as candle_nn::AdamW::step.
             let next_m = ((s.m.as_tensor() * beta1)? + (g * (1.0 - beta1))?)?;
             let next_v = ((s.v.as_tensor() * beta2)? + (g.sqr()? * (1.0 - beta2))?)?;
