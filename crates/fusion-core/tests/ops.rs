@@ -280,10 +280,16 @@ fn pixel_cross_entropy_matches_candle_value_and_gradient() {
             let stock = pixel_cross_entropy_stock(z.as_tensor(), t, weights).unwrap();
             let e = rel_diff(&ours, &stock);
             assert!(e <= 1e-4, "{what}: loss off by {e}");
-            let up = |l: Tensor| ((l * 2.5).unwrap() + 1.0).unwrap().backward().unwrap();
-            let (g1, g2) = (up(ours), up(stock));
-            let e = rel_diff(g1.get(&z).unwrap(), g2.get(&z).unwrap());
-            assert!(e <= 1e-4, "{what}: gradient off by {e}");
+            let up = |l: &Tensor| ((l * 2.5).unwrap() + 1.0).unwrap().backward().unwrap();
+            let want = up(&stock);
+            let want = want.get(&z).unwrap();
+            // The gradient kept by the forward pass (first backward), and the
+            // one the backward makes itself (a second backward of the same loss).
+            for pass in ["first", "second"] {
+                let got = up(&ours);
+                let e = rel_diff(got.get(&z).unwrap(), want);
+                assert!(e <= 1e-4, "{what}: {pass} gradient off by {e}");
+            }
         }
     }
 }

@@ -7,8 +7,11 @@
 //! weights (then the plain mean), as PyTorch's
 //! `F.cross_entropy(logits, targets, weight=w)`.
 //!
-//! Backward, also one pass: `dz_i[c] = g w[t_i] / sum_j w[t_j] (softmax_i[c] -
-//! [c == t_i])` with `g` the loss's upstream gradient. Both directions walk a
+//! Gradient: `dz_i[c] = g w[t_i] / sum_j w[t_j] (softmax_i[c] - [c == t_i])`
+//! with `g` the loss's upstream gradient. When the logits are part of a graph,
+//! the forward pass computes it for `g = 1` alongside the loss (each `exp`
+//! once) and keeps it for `bwd`, which hands it over (scaled if `g != 1`);
+//! otherwise `bwd` makes it in a pass of its own. Both directions walk a
 //! sample's pixels in blocks, channel-outer (channel planes are contiguous),
 //! with per-pixel max and sum vectors for the block; samples are split over
 //! the threads ([`super::cpu::par_ranges`]), partial sums added in a fixed order.
@@ -18,6 +21,8 @@
 
 use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 
+use std::sync::Mutex;
+
 use super::cpu::{f32_slice, par_ranges, par_ranges_mut};
 
 const NAME: &str = "fusion-pixel-cross-entropy";
@@ -26,18 +31,29 @@ const NAME: &str = "fusion-pixel-cross-entropy";
 const BLOCK: usize = 512;
 
 /// The op over the logits; targets and weights are constants of the op.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 pub struct PixelCrossEntropy {
     /// `[B * H * W]` class ids, each `< C` (checked by the caller).
     targets: Vec<u32>,
     /// `[C]` class weights, or none (all 1).
     weights: Option<Vec<f32>>,
+    /// Compute the gradient in the forward pass (the logits are in a graph).
+    with_grad: bool,
+    /// That gradient for an upstream gradient of 1, until `bwd` takes it.
+    grad: Mutex<Option<Vec<f32>>>,
 }
 
 impl PixelCrossEntropy {
-    /// `targets`: `B H W` ids `< C`; `weights`: `C` values or none.
-    pub fn new(targets: Vec<u32>, weights: Option<Vec<f32>>) -> Self {
-        Self { targets, weights }
+    /// `targets`: `B H W` ids `< C`; `weights`: `C` values or none;
+    /// `with_grad`: also compute the gradient during the forward pass (when
+    /// a backward will follow), so that the backward needs no pass of its own.
+    pub fn new(targets: Vec<u32>, weights: Option<Vec<f32>>, with_grad: bool) -> Self {
+        Self {
+            targets,
+            weights,
+            with_grad,
+            grad: Mutex::new(None),
+        }
     }
 
     fn weight(&self, t: u32) -> f32 {
@@ -124,6 +140,81 @@ fn block_max_sum(z: &[f32], c: usize, n: usize, p0: usize, m: &mut [f32], s: &mu
     }
 }
 
+impl PixelCrossEntropy {
+    /// Weighted NLL sum over the samples `range`; with `grad` (that range's
+    /// part of `dz`, `[len, C, n]`) also `dz = scale w[t] (softmax - onehot)`
+    /// in the same pass, each `exp` taken once.
+    fn kernel(
+        &self,
+        z: &[f32],
+        (c, n): (usize, usize),
+        range: std::ops::Range<usize>,
+        mut grad: Option<&mut [f32]>,
+        scale: f32,
+    ) -> f64 {
+        let per = c * n;
+        let mut total = 0f64;
+        let (mut m, mut sm, mut coef) = ([0f32; BLOCK], [0f32; BLOCK], [0f32; BLOCK]);
+        for (j, i) in range.enumerate() {
+            let zb = &z[i * per..(i + 1) * per];
+            let tb = &self.targets[i * n..(i + 1) * n];
+            let mut db = grad.as_deref_mut().map(|g| &mut g[j * per..(j + 1) * per]);
+            for p0 in (0..n).step_by(BLOCK) {
+                let len = BLOCK.min(n - p0);
+                let (m, sm, coef) = (&mut m[..len], &mut sm[..len], &mut coef[..len]);
+                let tq = &tb[p0..p0 + len];
+                match db.as_deref_mut() {
+                    None => block_max_sum(zb, c, n, p0, m, sm),
+                    Some(db) => {
+                        // exp(z - m) straight into dz, summed on the way.
+                        m.copy_from_slice(&zb[p0..p0 + len]);
+                        for k in 1..c {
+                            for (mv, &v) in m.iter_mut().zip(&zb[k * n + p0..k * n + p0 + len]) {
+                                *mv = mv.max(v);
+                            }
+                        }
+                        sm.fill(0.0);
+                        for k in 0..c {
+                            let r = k * n + p0..k * n + p0 + len;
+                            let (row, out) = (&zb[r.clone()], &mut db[r]);
+                            for (((o, &v), &mv), sv) in
+                                out.iter_mut().zip(row).zip(m.iter()).zip(sm.iter_mut())
+                            {
+                                *o = exp_nonpositive(v - mv);
+                                *sv += *o;
+                            }
+                        }
+                    }
+                }
+                let mut acc = 0f32;
+                for (q, ((&mv, &sv), &t)) in m.iter().zip(sm.iter()).zip(tq).enumerate() {
+                    let nll = mv + sv.ln() - zb[t as usize * n + p0 + q];
+                    acc += self.weight(t) * nll;
+                }
+                total += acc as f64;
+                let Some(db) = db.as_deref_mut() else {
+                    continue;
+                };
+                // softmax * scale * w[t] = exp(z - m) * coef
+                for ((cv, &sv), &t) in coef.iter_mut().zip(sm.iter()).zip(tq) {
+                    *cv = scale * self.weight(t) / sv;
+                }
+                for k in 0..c {
+                    let out = &mut db[k * n + p0..k * n + p0 + len];
+                    for (o, &cv) in out.iter_mut().zip(coef.iter()) {
+                        *o *= cv;
+                    }
+                }
+                // - scale * w[t] at the target class
+                for (q, &t) in tq.iter().enumerate() {
+                    db[t as usize * n + p0 + q] -= scale * self.weight(t);
+                }
+            }
+        }
+        total
+    }
+}
+
 impl CustomOp1 for PixelCrossEntropy {
     fn name(&self) -> &'static str {
         NAME
@@ -132,29 +223,20 @@ impl CustomOp1 for PixelCrossEntropy {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (b, c, n) = self.dims(l)?;
         let z = f32_slice(s, l, NAME, "logits")?;
-        // One weighted NLL sum per range of samples.
-        let partials = par_ranges(b, |range| {
-            let mut total = 0f64;
-            let (mut m, mut sm) = ([0f32; BLOCK], [0f32; BLOCK]);
-            for i in range {
-                let zb = &z[i * c * n..(i + 1) * c * n];
-                let tb = &self.targets[i * n..(i + 1) * n];
-                for p0 in (0..n).step_by(BLOCK) {
-                    let len = BLOCK.min(n - p0);
-                    let (m, sm) = (&mut m[..len], &mut sm[..len]);
-                    block_max_sum(zb, c, n, p0, m, sm);
-                    let mut acc = 0f32;
-                    for (j, (&mv, &sv)) in m.iter().zip(sm.iter()).enumerate() {
-                        let p = p0 + j;
-                        let t = tb[p];
-                        let nll = mv + sv.ln() - zb[t as usize * n + p];
-                        acc += self.weight(t) * nll;
-                    }
-                    total += acc as f64;
-                }
+        let partials = if self.with_grad {
+            // The gradient for an upstream 1 (`loss.backward()`), kept for `bwd`.
+            let scale = (1.0 / self.weight_sum()) as f32;
+            let mut dz = vec![0f32; b * c * n];
+            let partials = par_ranges_mut(b, &mut dz, c * n, |range, part| {
+                self.kernel(z, (c, n), range, Some(part), scale)
+            });
+            if let Ok(mut cache) = self.grad.lock() {
+                *cache = Some(dz);
             }
-            total
-        });
+            partials
+        } else {
+            par_ranges(b, |range| self.kernel(z, (c, n), range, None, 0.0))
+        };
         let loss = partials.iter().sum::<f64>() / self.weight_sum();
         Ok((CpuStorage::F32(vec![loss as f32]), Shape::from(())))
     }
@@ -163,6 +245,11 @@ impl CustomOp1 for PixelCrossEntropy {
         let g = grad_res
             .to_dtype(candle_core::DType::F32)?
             .to_scalar::<f32>()?;
+        let cached = self.grad.lock().ok().and_then(|mut c| c.take());
+        if let Some(dz) = cached {
+            let dz = Tensor::from_vec(dz, arg.shape(), arg.device())?;
+            return Ok(Some(if g == 1.0 { dz } else { (dz * g as f64)? }));
+        }
         let back = PixelCrossEntropyBackward {
             op: self,
             scale: (g as f64 / self.weight_sum()) as f32,
@@ -171,7 +258,8 @@ impl CustomOp1 for PixelCrossEntropy {
     }
 }
 
-/// `logits -> dloss/dlogits`, given the upstream gradient folded into `scale`.
+/// `logits -> dloss/dlogits`, given the upstream gradient folded into `scale`
+/// (when the forward kept no gradient, e.g. a second backward).
 struct PixelCrossEntropyBackward<'a> {
     op: &'a PixelCrossEntropy,
     /// `g / sum_i w[t_i]`.
@@ -186,38 +274,9 @@ impl CustomOp1 for PixelCrossEntropyBackward<'_> {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (b, c, n) = self.op.dims(l)?;
         let z = f32_slice(s, l, NAME, "logits")?;
-        let per = c * n;
-        let mut dz = vec![0f32; b * per];
-        par_ranges_mut(b, &mut dz, per, |range, part| {
-            let (mut m, mut sm) = ([0f32; BLOCK], [0f32; BLOCK]);
-            let mut coef = [0f32; BLOCK];
-            for (db, i) in part.chunks_exact_mut(per).zip(range) {
-                let zb = &z[i * per..(i + 1) * per];
-                let tb = &self.op.targets[i * n..(i + 1) * n];
-                for p0 in (0..n).step_by(BLOCK) {
-                    let len = BLOCK.min(n - p0);
-                    let (m, sm, coef) = (&mut m[..len], &mut sm[..len], &mut coef[..len]);
-                    let tq = &tb[p0..p0 + len];
-                    block_max_sum(zb, c, n, p0, m, sm);
-                    // softmax * scale * w[t] = exp(z - m) * coef
-                    for ((cv, &sv), &t) in coef.iter_mut().zip(sm.iter()).zip(tq) {
-                        *cv = self.scale * self.op.weight(t) / sv;
-                    }
-                    for k in 0..c {
-                        let r = k * n + p0..k * n + p0 + len;
-                        let (row, out) = (&zb[r.clone()], &mut db[r]);
-                        for (((o, &v), &mv), &cv) in
-                            out.iter_mut().zip(row).zip(m.iter()).zip(coef.iter())
-                        {
-                            *o = exp_nonpositive(v - mv) * cv;
-                        }
-                    }
-                    // - scale * w[t] at the target class
-                    for (j, &t) in tq.iter().enumerate() {
-                        db[t as usize * n + p0 + j] -= self.scale * self.op.weight(t);
-                    }
-                }
-            }
+        let mut dz = vec![0f32; b * c * n];
+        par_ranges_mut(b, &mut dz, c * n, |range, part| {
+            self.op.kernel(z, (c, n), range, Some(part), self.scale)
         });
         Ok((CpuStorage::F32(dz), l.shape().clone()))
     }

@@ -91,9 +91,10 @@ pub fn pixel_cross_entropy_with(
         Some(wt) => Some(wt.to_dtype(DType::F32)?.to_vec1::<f32>()?),
         None => None,
     };
+    let with_grad = logits.track_op();
     logits
         .contiguous()?
-        .apply_op1(PixelCrossEntropy::new(ids, weights))
+        .apply_op1(PixelCrossEntropy::new(ids, weights, with_grad))
 }
 
 /// The stock-candle cross-entropy (any device): `[B, C, H, W] -> [N, C]`
