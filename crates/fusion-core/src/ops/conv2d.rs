@@ -20,7 +20,7 @@ use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::cpu::{
     f32_slice, fill_bias, par_ranges_mut, relu_grad_and_bias, relu_in_place, tensor_f32,
-    threads_per_sample, with_scratch,
+    threads_per_sample, transpose_add, with_scratch,
 };
 use super::gemm::{matmul_threads, Mat};
 use super::im2col::Geometry;
@@ -241,15 +241,19 @@ impl CustomOp3 for Conv2dBackward {
         let partials: Vec<Vec<f32>> = par_ranges_mut(d.b, dx_all, dx_per, |range, dx_chunk| {
             let mut acc = vec![0.0f32; dw_len + d.co];
             let (dw, db) = acc.split_at_mut(dw_len);
+            // dW^T [kk, Co], transposed into dW once per range (see below).
+            let mut dwt = vec![0.0f32; dw_len];
             with_scratch([kk * n, per_out, kk * n], |[col, g, dcol]| {
                 for (j, i) in range.enumerate() {
                     let x_b = &x[i * per_in..(i + 1) * per_in];
                     let o = i * per_out..(i + 1) * per_out;
                     relu_grad_and_bias(&gy[o.clone()], &y[o], relu, n, g, db);
                     d.g.im2col(x_b, col);
-                    // dW [Co, kk] += g [Co, n] * col^T [n, kk]
-                    let (gm, colt) = (Mat::rows(g, d.co, n), Mat::cols(col, n, kk));
-                    matmul_threads(dw, gm, colt, true, threads);
+                    // dW^T [kk, Co] += col [kk, n] * g^T [n, Co]: computed
+                    // transposed so that `gemm` repacks g (Co rows) rather
+                    // than col (kk = Ci k k rows, 8x more in the seg net).
+                    let (colm, gt) = (Mat::rows(col, kk, n), Mat::cols(g, n, d.co));
+                    matmul_threads(&mut dwt, colm, gt, true, threads);
                     if self.need_dx {
                         // dcol [kk, n] = W^T [kk, Co] * g [Co, n]
                         let (wt, gm) = (Mat::cols(&w, kk, d.co), Mat::rows(g, d.co, n));
@@ -259,6 +263,7 @@ impl CustomOp3 for Conv2dBackward {
                     }
                 }
             });
+            transpose_add(&dwt, kk, d.co, dw);
             acc
         });
         for p in &partials {

@@ -20,7 +20,7 @@ use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::cpu::{
     f32_slice, fill_bias, par_ranges_mut, relu_grad_and_bias, relu_in_place, tensor_f32,
-    threads_per_sample, with_scratch,
+    threads_per_sample, transpose_add, with_scratch,
 };
 use super::gemm::{matmul_threads, Mat};
 use super::im2col::Geometry;
@@ -239,15 +239,18 @@ impl CustomOp3 for ConvTranspose2dBackward {
         let partials: Vec<Vec<f32>> = par_ranges_mut(d.b, dx_all, dx_per, |range, dx_chunk| {
             let mut acc = vec![0.0f32; dw_len + co];
             let (dw, db) = acc.split_at_mut(dw_len);
+            // dW^T [Co k k, Ci], transposed into dW once per range.
+            let mut dwt = vec![0.0f32; dw_len];
             with_scratch([per_out, rows * n], |[g, dcol]| {
                 for (j, i) in range.enumerate() {
                     let x_b = &x[i * per_in..(i + 1) * per_in];
                     let o = i * per_out..(i + 1) * per_out;
                     relu_grad_and_bias(&gy[o.clone()], &y[o], relu, plane, g, db);
                     d.g.im2col(g, dcol);
-                    // dW [Ci, Co k k] += x_b [Ci, H W] * dcol^T [H W, Co k k]
-                    let (xm, dcolt) = (Mat::rows(x_b, d.ci, n), Mat::cols(dcol, n, rows));
-                    matmul_threads(dw, xm, dcolt, true, threads);
+                    // dW^T [Co k k, Ci] += dcol [Co k k, H W] * x_b^T [H W, Ci]:
+                    // transposed so that `gemm` repacks x_b, not dcol (8x larger).
+                    let (dcolm, xt) = (Mat::rows(dcol, rows, n), Mat::cols(x_b, n, d.ci));
+                    matmul_threads(&mut dwt, dcolm, xt, true, threads);
                     if self.need_dx {
                         // dx_b [Ci, H W] = W [Ci, Co k k] * dcol [Co k k, H W]
                         let dx_b = &mut dx_chunk[j * per_in..(j + 1) * per_in];
@@ -256,6 +259,7 @@ impl CustomOp3 for ConvTranspose2dBackward {
                     }
                 }
             });
+            transpose_add(&dwt, rows, d.ci, dw);
             acc
         });
         for p in &partials {

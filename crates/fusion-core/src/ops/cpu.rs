@@ -163,6 +163,15 @@ pub fn relu_grad_and_bias(
     }
 }
 
+/// `dst [c, r] += src^T` for a row-major `src [r, c]`.
+pub fn transpose_add(src: &[f32], r: usize, c: usize, dst: &mut [f32]) {
+    for (i, row) in src.chunks_exact(c).take(r).enumerate() {
+        for (j, &v) in row.iter().enumerate() {
+            dst[j * r + i] += v;
+        }
+    }
+}
+
 /// Fills each channel of `y` (`[c, n]`) with its bias.
 pub fn fill_bias(y: &mut [f32], bias: &[f32], n: usize) {
     for (yc, &b) in y.chunks_exact_mut(n).zip(bias) {
@@ -219,6 +228,14 @@ mod tests {
             par_ranges(3, |q| q.len()).iter().sum::<usize>() * r.len()
         });
         assert_eq!(sums.iter().sum::<usize>(), 12);
+    }
+
+    #[test]
+    fn transpose_add_adds_the_transpose() {
+        let src = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]; // [2, 3]
+        let mut dst = [1.0; 6]; // [3, 2]
+        transpose_add(&src, 2, 3, &mut dst);
+        assert_eq!(dst, [2.0, 5.0, 3.0, 6.0, 4.0, 7.0]);
     }
 
     #[test]
