@@ -292,7 +292,12 @@ pub fn run(o: &EpochOptions) -> Result<EpochReport> {
     let features = extract_features(&net, &depth_net, &images, o.extract_batch, &dev)?;
     let extract_s = secs(t);
     let (vm, head) = build(o.seed, |vb| FusionHead::new(&FusionConfig::default(), vb))?;
-    let mut opt = AdamW::from_varmap(&vm, opt_cfg())?;
+    // As fusion-train: the input statistics are constants, not trained.
+    head.set_input_stats(
+        &vm,
+        &features.input_stats(&(0..features.n).collect::<Vec<_>>()),
+    )?;
+    let mut opt = AdamW::from_varmap_where(&vm, opt_cfg(), crate::models::fusion::is_trained)?;
     let (mut dbuf, mut ebuf) = (Vec::new(), Vec::new());
     let steer = &images.steer;
     let (train_s, epoch_steps, timed_steps) = time_epoch(n, o.batch, 0, o.seed, |idx| {
