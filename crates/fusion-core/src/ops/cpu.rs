@@ -154,10 +154,12 @@ pub fn relu_grad_and_bias(
         let (gs, ys, out) = (&grad[r.clone()], &y[r.clone()], &mut g[r]);
         if relu {
             for ((o, &gv), &yv) in out.iter_mut().zip(gs).zip(ys) {
-                *o = if yv > 0.0 { gv } else { 0.0 };
+                *o = if yv > 0.0 { flush(gv) } else { 0.0 };
             }
         } else {
-            out.copy_from_slice(gs);
+            for (o, &gv) in out.iter_mut().zip(gs) {
+                *o = flush(gv);
+            }
         }
         *dbc += lane_sum(out);
     }
@@ -179,16 +181,56 @@ pub fn fill_bias(y: &mut [f32], bias: &[f32], n: usize) {
     }
 }
 
-/// `max(y, 0)` in place.
+/// `v`, or 0 when `v` is subnormal (`|v| < f32::MIN_POSITIVE`).
+///
+/// Why: as training converges, some activations and gradients become
+/// subnormal, and every multiply on one costs a microcode assist of ~100
+/// cycles on x86 (Rust keeps the FTZ/DAZ modes off, and changing them is
+/// undefined behaviour). Flushing them where they are made, in the passes
+/// that already touch every element, keeps the GEMMs fed with normal
+/// numbers; the change is below 1.2e-38 per element.
+#[inline(always)]
+pub fn flush(v: f32) -> f32 {
+    if v.abs() < f32::MIN_POSITIVE {
+        0.0
+    } else {
+        v
+    }
+}
+
+/// `max(y, 0)` in place, with subnormal results flushed to 0 ([`flush`]).
 pub fn relu_in_place(y: &mut [f32]) {
     for v in y {
-        *v = v.max(0.0);
+        *v = if *v >= f32::MIN_POSITIVE { *v } else { 0.0 };
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn subnormals_are_flushed_in_the_relu_passes_and_normals_kept() {
+        let tiny = f32::MIN_POSITIVE / 4.0; // subnormal
+        assert!(tiny > 0.0 && !tiny.is_normal());
+        assert_eq!(flush(tiny), 0.0);
+        assert_eq!(flush(-tiny), 0.0);
+        assert_eq!(flush(f32::MIN_POSITIVE), f32::MIN_POSITIVE);
+        assert_eq!(flush(-2.5), -2.5);
+        let mut y = [tiny, -1.0, 3.0, f32::MIN_POSITIVE, -tiny, 0.0];
+        relu_in_place(&mut y);
+        assert_eq!(y, [0.0, 0.0, 3.0, f32::MIN_POSITIVE, 0.0, 0.0]);
+        // One channel of 4: the masked gradient, with and without ReLU.
+        let grad = [tiny, 2.0, -tiny, -3.0];
+        let ys = [1.0, 1.0, 1.0, -1.0];
+        let (mut g, mut db) = ([9.0; 4], [0.5]);
+        relu_grad_and_bias(&grad, &ys, true, 4, &mut g, &mut db);
+        assert_eq!(g, [0.0, 2.0, 0.0, 0.0]);
+        assert_eq!(db, [2.5]);
+        relu_grad_and_bias(&grad, &ys, false, 4, &mut g, &mut db);
+        assert_eq!(g, [0.0, 2.0, 0.0, -3.0]);
+        assert_eq!(db, [1.5]);
+    }
 
     #[test]
     fn scratch_pieces_have_the_asked_lengths_and_nest() {
