@@ -146,7 +146,9 @@ pub const STATS_PREFIX: &str = "standardise";
 /// Whether variable `name` of a head is trained (everything but the
 /// standardisation constants).
 pub fn is_trained(name: &str) -> bool {
-    !name.starts_with(&format!("{STATS_PREFIX}."))
+    !name
+        .strip_prefix(STATS_PREFIX)
+        .is_some_and(|rest| rest.starts_with('.'))
 }
 
 /// Per-feature mean and standard deviation of the head's two inputs.
@@ -290,6 +292,10 @@ impl FusionHead {
                 self.embedding_dim,
             ),
         ];
+        let data = varmap
+            .data()
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
         for (name, mean, std, dim) in parts {
             if mean.len() != dim || std.len() != dim {
                 bail!("fusion head: {name} statistics must have {dim} entries")
@@ -297,10 +303,6 @@ impl FusionHead {
             if let Some(s) = std.iter().find(|s| !(s.is_finite() && **s > 0.0)) {
                 bail!("fusion head: {name} standard deviation {s} is not positive")
             }
-            let data = varmap
-                .data()
-                .lock()
-                .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
             for (what, values) in [("mean", mean), ("std", std)] {
                 let key = format!("{STATS_PREFIX}.{name}.{what}");
                 let Some(var) = data.get(&key) else {

@@ -23,6 +23,11 @@ fn fan_in(dims: &[usize]) -> usize {
     dims.iter().skip(1).product::<usize>().max(1)
 }
 
+/// PyTorch's default init bound for a layer whose weight has shape `dims`.
+fn bound(dims: &[usize]) -> f64 {
+    1.0 / (fan_in(dims) as f64).sqrt()
+}
+
 /// Re-initialise every variable of `varmap` (named `<prefix>.weight` or
 /// `<prefix>.bias`) with PyTorch's default rule, drawing from `rng`.
 pub fn init_pytorch_default(varmap: &VarMap, rng: &mut Rng) -> Result<()> {
@@ -37,17 +42,16 @@ pub fn init_pytorch_default(varmap: &VarMap, rng: &mut Rng) -> Result<()> {
             continue;
         }
         let var = &data[name];
-        let fan = if name.ends_with(".weight") {
-            fan_in(var.dims())
+        let bound = if name.ends_with(".weight") {
+            bound(var.dims())
         } else if let Some(prefix) = name.strip_suffix(".bias") {
             match data.get(&format!("{prefix}.weight")) {
-                Some(w) => fan_in(w.dims()),
+                Some(w) => bound(w.dims()),
                 None => bail!("init: bias {name} has no sibling weight"),
             }
         } else {
             bail!("init: variable {name} is neither a weight nor a bias")
         };
-        let bound = 1.0 / (fan as f64).sqrt();
         let n = var.elem_count();
         let values: Vec<f32> = (0..n).map(|_| rng.range(-bound, bound) as f32).collect();
         let t = Tensor::from_vec(values, var.shape(), var.device())?.to_dtype(var.dtype())?;
@@ -74,7 +78,7 @@ pub fn redraw_unit(varmap: &VarMap, prefix: &str, unit: usize, rng: &mut Rng) ->
     if unit >= dims[0] || b.dims() != [dims[0]] {
         bail!("init: unit {unit} out of range for {prefix} {dims:?}")
     }
-    let bound = 1.0 / (fan_in(&dims) as f64).sqrt();
+    let bound = bound(&dims);
     let row: usize = dims[1..].iter().product();
     let mut wv = w.as_tensor().flatten_all()?.to_vec1::<f32>()?;
     for v in &mut wv[unit * row..(unit + 1) * row] {

@@ -186,7 +186,7 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<DepthOutcome> {
     let mut task = DepthTask {
         net: &net,
         varmap: &varmap,
-        probe: probe.clone(),
+        probe,
         recycle: cfg.recycle_dead_filters,
         recycled: [0; 3],
         images: &images,
