@@ -19,8 +19,8 @@
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::cpu::{
-    f32_slice, fill_bias, par_ranges_mut, relu_grad_and_bias, relu_in_place, tensor_f32,
-    threads_per_sample, transpose_add, with_scratch,
+    f32_slice, fill_bias, par_ranges_mut, relu_grad_and_bias, relu_in_place, split_gradients,
+    tensor_f32, threads_per_sample, transpose_add, with_scratch,
 };
 use super::gemm::{matmul_threads, Mat};
 use super::im2col::Geometry;
@@ -175,21 +175,7 @@ impl CustomOp3 for Conv2dOp {
             need_dx,
         };
         let flat = x.apply_op3_no_bwd(res, &grad.contiguous()?, &back)?;
-        let mut at = 0;
-        let dx = if need_dx {
-            at = x.elem_count();
-            Some(flat.narrow(0, 0, at)?.reshape(x.shape())?)
-        } else {
-            None
-        };
-        let (dw, db) = if need_dw {
-            let dw = flat.narrow(0, at, w.elem_count())?.reshape(w.shape())?;
-            let db = flat.narrow(0, at + w.elem_count(), bias.elem_count())?;
-            (Some(dw), Some(db))
-        } else {
-            (None, None)
-        };
-        Ok((dx, dw, db))
+        split_gradients(&flat, x, w, bias, need_dx, need_dw)
     }
 }
 

@@ -165,6 +165,30 @@ pub fn relu_grad_and_bias(
     }
 }
 
+/// The gradients of a conv-like op's `(x, weight, bias)` from its backward
+/// kernel's one flat output `[dx (if need_dx), dW, db (if need_dw)]`.
+pub fn split_gradients(
+    flat: &Tensor,
+    x: &Tensor,
+    w: &Tensor,
+    bias: &Tensor,
+    need_dx: bool,
+    need_dw: bool,
+) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    let at = if need_dx { x.elem_count() } else { 0 };
+    let dx = if need_dx {
+        Some(flat.narrow(0, 0, at)?.reshape(x.shape())?)
+    } else {
+        None
+    };
+    if !need_dw {
+        return Ok((dx, None, None));
+    }
+    let dw = flat.narrow(0, at, w.elem_count())?.reshape(w.shape())?;
+    let db = flat.narrow(0, at + w.elem_count(), bias.elem_count())?;
+    Ok((dx, Some(dw), Some(db)))
+}
+
 /// `dst [c, r] += src^T` for a row-major `src [r, c]`.
 pub fn transpose_add(src: &[f32], r: usize, c: usize, dst: &mut [f32]) {
     for (i, row) in src.chunks_exact(c).take(r).enumerate() {
