@@ -18,6 +18,7 @@ struct Args {
 }
 
 fn main() -> ExitCode {
+    fusion_core::threads::pin_thread_count();
     let args = Args::parse();
     fusion_cli::train_stage(
         &args.train,
