@@ -12,7 +12,7 @@
 //! - [`stages`]: one `run` per pipeline stage binary (datagen, seg, depth, fusion, evaluate).
 //! - [`eval`]: metrics, closed-loop driving, figures.
 //! - [`error`]: the project's error type; every message is one line naming the file.
-//! - [`threads`]: the process's CPU thread count, fixed once at start-up.
+//! - [`runtime`]: process-wide settings made first in `main` (thread count, allocator).
 
 pub mod bench;
 pub mod config;
@@ -21,8 +21,8 @@ pub mod error;
 pub mod eval;
 pub mod models;
 pub mod ops;
+pub mod runtime;
 pub mod stages;
-pub mod threads;
 pub mod train;
 
 pub use error::{Error, Result};

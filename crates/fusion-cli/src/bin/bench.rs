@@ -137,6 +137,10 @@ fn run() -> Result<()> {
 }
 
 fn main() -> ExitCode {
+    // The allocator settings of the stage binaries, so that a bare `bench`
+    // times steps as training runs them (bench.sh sets GLIBC_TUNABLES for
+    // both frameworks, which this then leaves alone).
+    fusion_core::runtime::keep_freed_memory();
     match run() {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -60,6 +60,6 @@ fn run(args: Args) -> anyhow::Result<()> {
 }
 
 fn main() -> ExitCode {
-    fusion_core::threads::pin_thread_count();
+    fusion_core::runtime::configure();
     fusion_cli::finish(run(Args::parse()))
 }

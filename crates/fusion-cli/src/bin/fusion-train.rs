@@ -23,7 +23,7 @@ struct Args {
 }
 
 fn main() -> ExitCode {
-    fusion_core::threads::pin_thread_count();
+    fusion_core::runtime::configure();
     let args = Args::parse();
     fusion_cli::train_stage(
         &args.train,

@@ -1,0 +1,52 @@
+//! Process-wide settings every compute binary makes first in `main`, before
+//! any thread exists: a fixed thread count and glibc allocator thresholds.
+
+/// Applies [`pin_thread_count`] and [`keep_freed_memory`].
+pub fn configure() {
+    pin_thread_count();
+    keep_freed_memory();
+}
+
+/// Fixes the thread count for the whole process.
+///
+/// Why: candle 0.11.1 asks `utils::get_num_threads()` on every CPU matmul,
+/// and without `RAYON_NUM_THREADS` that reads `/proc/cpuinfo` each time
+/// (`num_cpus::get_physical`): 228k file opens, a third of the wall time of
+/// one fusion-train run. The count candle would pick is resolved once and
+/// exported, which rayon's global pool (the project's kernels) reads too.
+pub fn pin_thread_count() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let n = candle_core::utils::get_num_threads();
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
+}
+
+/// Heap blocks freed below this size stay in the process (glibc's default
+/// returns anything above 128 KiB to the OS at once).
+pub const TRIM_THRESHOLD_BYTES: i32 = 1 << 30;
+/// Allocations from this size on get their own mapping (glibc's default
+/// threshold is 128 KiB, raised dynamically up to 32 MiB).
+pub const MMAP_THRESHOLD_BYTES: i32 = 32 << 20;
+
+/// Keeps freed activation buffers inside the process, unless the user set
+/// `GLIBC_TUNABLES` (which then wins).
+///
+/// Why: a training step frees and re-allocates the same multi-MiB tensors;
+/// with glibc's defaults each step returns them to the OS and page-faults
+/// them back, and with two threads every such fault also flushes the other
+/// core's TLB. Measured: a quick seg-train epoch 124-129 -> 170-171
+/// samples/s (2 threads, peak RSS 172 -> 177 MB); the bench's seg and depth
+/// steps at batch 32, 2 threads, 145-153 -> 173-213 and 2,664-2,853 ->
+/// 3,969-4,074 samples/s.
+pub fn keep_freed_memory() {
+    if std::env::var_os("GLIBC_TUNABLES").is_some() {
+        return;
+    }
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets glibc's allocator parameters; called first
+    // in `main`, before any other thread can be allocating.
+    unsafe {
+        libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES);
+        libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES);
+    }
+}
