@@ -7,6 +7,8 @@ use std::ops::Range;
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, Layout, Result, Storage, Tensor};
 
+use super::simd::avx512_fn;
+
 /// The f32 elements of a contiguous CPU storage.
 pub fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str, what: &str) -> Result<&'a [f32]> {
     let data = match s {
@@ -127,6 +129,7 @@ pub fn par_ranges_mut<T: Send, E: Send>(
 const LANES: usize = 16;
 
 /// `sum(v)` over `LANES` interleaved partial sums, added in a fixed order.
+#[inline]
 pub fn lane_sum(v: &[f32]) -> f32 {
     let mut acc = [0f32; LANES];
     let chunks = v.chunks_exact(LANES);
@@ -139,32 +142,34 @@ pub fn lane_sum(v: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
-/// `g = grad * (y > 0)` when `relu`, else a copy of `grad`; also adds each
-/// channel's sum of `g` to `db` (`g` and `grad` are `[c, n]`).
-pub fn relu_grad_and_bias(
-    grad: &[f32],
-    y: &[f32],
-    relu: bool,
-    n: usize,
-    g: &mut [f32],
-    db: &mut [f32],
-) {
-    for (c, dbc) in db.iter_mut().enumerate() {
-        let r = c * n..(c + 1) * n;
-        let (gs, ys, out) = (&grad[r.clone()], &y[r.clone()], &mut g[r]);
-        if relu {
-            for ((o, &gv), &yv) in out.iter_mut().zip(gs).zip(ys) {
-                // One select, no branch: `if yv > 0.0 { flush(gv) }` compiled
-                // to a scalar branchy loop (35% slower depth step).
-                let keep = (yv > 0.0) & !is_subnormal_or_zero(gv);
-                *o = if keep { gv } else { 0.0 };
+avx512_fn! {
+    /// `g = grad * (y > 0)` when `relu`, else a copy of `grad`; also adds each
+    /// channel's sum of `g` to `db` (`g` and `grad` are `[c, n]`).
+    pub fn relu_grad_and_bias(
+        grad: &[f32],
+        y: &[f32],
+        relu: bool,
+        n: usize,
+        g: &mut [f32],
+        db: &mut [f32],
+    ) {
+        for (c, dbc) in db.iter_mut().enumerate() {
+            let r = c * n..(c + 1) * n;
+            let (gs, ys, out) = (&grad[r.clone()], &y[r.clone()], &mut g[r]);
+            if relu {
+                for ((o, &gv), &yv) in out.iter_mut().zip(gs).zip(ys) {
+                    // One select, no branch: `if yv > 0.0 { flush(gv) }` compiled
+                    // to a scalar branchy loop (35% slower depth step).
+                    let keep = (yv > 0.0) & !is_subnormal_or_zero(gv);
+                    *o = if keep { gv } else { 0.0 };
+                }
+            } else {
+                for (o, &gv) in out.iter_mut().zip(gs) {
+                    *o = flush(gv);
+                }
             }
-        } else {
-            for (o, &gv) in out.iter_mut().zip(gs) {
-                *o = flush(gv);
-            }
+            *dbc += lane_sum(out);
         }
-        *dbc += lane_sum(out);
     }
 }
 
@@ -231,10 +236,12 @@ fn is_subnormal_or_zero(v: f32) -> bool {
     v.abs() < f32::MIN_POSITIVE
 }
 
-/// `max(y, 0)` in place, with subnormal results flushed to 0 ([`flush`]).
-pub fn relu_in_place(y: &mut [f32]) {
-    for v in y {
-        *v = if *v >= f32::MIN_POSITIVE { *v } else { 0.0 };
+avx512_fn! {
+    /// `max(y, 0)` in place, with subnormal results flushed to 0 ([`flush`]).
+    pub fn relu_in_place(y: &mut [f32]) {
+        for v in y {
+            *v = if *v >= f32::MIN_POSITIVE { *v } else { 0.0 };
+        }
     }
 }
 

@@ -24,6 +24,7 @@ use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use std::sync::Mutex;
 
 use super::cpu::{f32_slice, par_ranges, par_ranges_mut};
+use super::simd::avx512_fn;
 
 const NAME: &str = "fusion-pixel-cross-entropy";
 
@@ -56,6 +57,7 @@ impl PixelCrossEntropy {
         }
     }
 
+    #[inline(always)]
     fn weight(&self, t: u32) -> f32 {
         self.weights.as_ref().map_or(1.0, |w| w[t as usize])
     }
@@ -122,6 +124,7 @@ pub fn exp_nonpositive(x: f32) -> f32 {
 
 /// Per-pixel max `m` and `s = sum_c exp(z_c - m)` of one block: `z` is the
 /// sample's `[C, n]` logits, the block is pixels `p0..p0 + m.len()`.
+#[inline(always)]
 fn block_max_sum(z: &[f32], c: usize, n: usize, p0: usize, m: &mut [f32], s: &mut [f32]) {
     let len = m.len();
     m.copy_from_slice(&z[p0..p0 + len]);
@@ -147,17 +150,33 @@ impl PixelCrossEntropy {
     fn kernel(
         &self,
         z: &[f32],
-        (c, n): (usize, usize),
+        dims: (usize, usize),
         range: std::ops::Range<usize>,
-        mut grad: Option<&mut [f32]>,
+        grad: Option<&mut [f32]>,
         scale: f32,
     ) -> f64 {
+        ce_kernel(self, z, dims, range, grad, scale)
+    }
+}
+
+avx512_fn! {
+    /// [`PixelCrossEntropy::kernel`]'s body.
+    fn ce_kernel(
+        ce: &PixelCrossEntropy,
+        z: &[f32],
+        dims: (usize, usize),
+        range: std::ops::Range<usize>,
+        grad: Option<&mut [f32]>,
+        scale: f32,
+    ) -> f64 {
+        let (c, n) = dims;
+        let mut grad = grad;
         let per = c * n;
         let mut total = 0f64;
         let (mut m, mut sm, mut coef) = ([0f32; BLOCK], [0f32; BLOCK], [0f32; BLOCK]);
         for (j, i) in range.enumerate() {
             let zb = &z[i * per..(i + 1) * per];
-            let tb = &self.targets[i * n..(i + 1) * n];
+            let tb = &ce.targets[i * n..(i + 1) * n];
             let mut db = grad.as_deref_mut().map(|g| &mut g[j * per..(j + 1) * per]);
             for p0 in (0..n).step_by(BLOCK) {
                 let len = BLOCK.min(n - p0);
@@ -189,7 +208,7 @@ impl PixelCrossEntropy {
                 let mut acc = 0f32;
                 for (q, ((&mv, &sv), &t)) in m.iter().zip(sm.iter()).zip(tq).enumerate() {
                     let nll = mv + sv.ln() - zb[t as usize * n + p0 + q];
-                    acc += self.weight(t) * nll;
+                    acc += ce.weight(t) * nll;
                 }
                 total += acc as f64;
                 let Some(db) = db.as_deref_mut() else {
@@ -197,7 +216,7 @@ impl PixelCrossEntropy {
                 };
                 // softmax * scale * w[t] = exp(z - m) * coef
                 for ((cv, &sv), &t) in coef.iter_mut().zip(sm.iter()).zip(tq) {
-                    *cv = scale * self.weight(t) / sv;
+                    *cv = scale * ce.weight(t) / sv;
                 }
                 for k in 0..c {
                     let out = &mut db[k * n + p0..k * n + p0 + len];
@@ -207,7 +226,7 @@ impl PixelCrossEntropy {
                 }
                 // - scale * w[t] at the target class
                 for (q, &t) in tq.iter().enumerate() {
-                    db[t as usize * n + p0 + q] -= scale * self.weight(t);
+                    db[t as usize * n + p0 + q] -= scale * ce.weight(t);
                 }
             }
         }

@@ -21,6 +21,7 @@ use candle_core::{
 };
 
 use super::cpu::par_ranges_mut;
+use super::simd::avx512_fn;
 
 /// Max-pool of the paper's depth net: kernel 2, stride 2.
 pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
@@ -151,47 +152,61 @@ fn argmax4<T: num_like::Float>(v: [T; 4]) -> (usize, T) {
     (best, best_v)
 }
 
-/// Kernel 2, stride 2 forward of one plane (the depth net's pools): two
-/// input rows per output row, no index arithmetic per window.
-fn fwd_plane_2x2<T: num_like::Float>(plane: &[T], w: usize, ho: usize, wo: usize, o: &mut [T]) {
-    for (oy, orow) in o.chunks_exact_mut(wo).enumerate().take(ho) {
-        let r0 = &plane[2 * oy * w..][..2 * wo];
-        let r1 = &plane[(2 * oy + 1) * w..][..2 * wo];
-        for ((ov, a), b) in orow
-            .iter_mut()
-            .zip(r0.chunks_exact(2))
-            .zip(r1.chunks_exact(2))
-        {
-            *ov = argmax4([a[0], a[1], b[0], b[1]]).1;
+avx512_fn! {
+    /// Kernel 2, stride 2 forward of one plane (the depth net's pools): two
+    /// input rows per output row, no index arithmetic per window.
+    fn fwd_plane_2x2[T: num_like::Float](plane: &[T], w: usize, ho: usize, wo: usize, o: &mut [T]) {
+        for (oy, orow) in o.chunks_exact_mut(wo).enumerate().take(ho) {
+            let r0 = &plane[2 * oy * w..][..2 * wo];
+            let r1 = &plane[(2 * oy + 1) * w..][..2 * wo];
+            for ((ov, a), b) in orow
+                .iter_mut()
+                .zip(r0.chunks_exact(2))
+                .zip(r1.chunks_exact(2))
+            {
+                *ov = argmax4([a[0], a[1], b[0], b[1]]).1;
+            }
         }
     }
 }
 
-/// Kernel 2, stride 2 backward of one plane: each output's gradient goes to
-/// its window's argmax (`gi` starts at zero; windows do not overlap).
-fn bwd_plane_2x2<T: num_like::Float>(
-    plane: &[T],
-    go: &[T],
-    w: usize,
-    ho: usize,
-    wo: usize,
-    gi: &mut [T],
-) {
-    for (oy, grow) in go.chunks_exact(wo).enumerate().take(ho) {
-        let r0 = &plane[2 * oy * w..][..2 * wo];
-        let r1 = &plane[(2 * oy + 1) * w..][..2 * wo];
-        let (top, bottom) = gi[2 * oy * w..(2 * oy + 2) * w].split_at_mut(w);
-        let windows = r0.chunks_exact(2).zip(r1.chunks_exact(2));
-        let outs = top[..2 * wo]
-            .chunks_exact_mut(2)
-            .zip(bottom[..2 * wo].chunks_exact_mut(2));
-        for (((a, b), (t, u)), &g) in windows.zip(outs).zip(grow) {
-            let (i, _) = argmax4([a[0], a[1], b[0], b[1]]);
-            let pick = |j: usize| if i == j { g } else { T::ZERO };
-            t[0] = pick(0);
-            t[1] = pick(1);
-            u[0] = pick(2);
-            u[1] = pick(3);
+avx512_fn! {
+    /// Kernel 2, stride 2 backward of one plane: each output's gradient goes to
+    /// its window's argmax (windows do not overlap, so every input element of
+    /// the covered rows is written once).
+    ///
+    /// Branch-free, with [`argmax4`]'s rules as comparisons (`t1`..`t3`: element
+    /// 1, 2, 3 beats the running maximum), so the window loop vectorises; the
+    /// branchy `argmax4` version was a third of the depth step.
+    fn bwd_plane_2x2[T: num_like::Float](
+        plane: &[T],
+        go: &[T],
+        w: usize,
+        ho: usize,
+        wo: usize,
+        gi: &mut [T],
+    ) {
+        for (oy, grow) in go.chunks_exact(wo).enumerate().take(ho) {
+            let r0 = &plane[2 * oy * w..][..2 * wo];
+            let r1 = &plane[(2 * oy + 1) * w..][..2 * wo];
+            let (top, bottom) = gi[2 * oy * w..(2 * oy + 2) * w].split_at_mut(w);
+            let windows = r0.chunks_exact(2).zip(r1.chunks_exact(2));
+            let outs = top[..2 * wo]
+                .chunks_exact_mut(2)
+                .zip(bottom[..2 * wo].chunks_exact_mut(2));
+            for (((a, b), (t, u)), &g) in windows.zip(outs).zip(grow) {
+                let beats = |x: T, best: T| (x > best) | x.is_nan_();
+                let t1 = beats(a[1], a[0]);
+                let m1 = if t1 { a[1] } else { a[0] };
+                let t2 = beats(b[0], m1);
+                let m2 = if t2 { b[0] } else { m1 };
+                let t3 = beats(b[1], m2);
+                let pick = |win: bool| if win { g } else { T::ZERO };
+                t[0] = pick(!(t1 | t2 | t3));
+                t[1] = pick(t1 & !(t2 | t3));
+                u[0] = pick(t2 & !t3);
+                u[1] = pick(t3);
+            }
         }
     }
 }
@@ -314,6 +329,7 @@ mod num_like {
 mod tests {
     use super::*;
     use candle_core::{DType, Device, Var};
+    use std::sync::atomic::Ordering;
 
     /// Hand-computed reference: forward values, and the gradient of
     /// `sum(pool(x) * g)` w.r.t. `x` for output weights `g = 1, 2, 3, ...`.
@@ -432,10 +448,18 @@ mod tests {
                 .collect();
             let (ho, wo) = op.out_size(h, w).unwrap();
             let g: Vec<f32> = (0..2 * ho * wo).map(|i| i as f32 + 1.0).collect();
-            let (y, gx) = (
-                op.fwd_plane(&x, [1, 2, h, w]),
-                op.bwd_plane(&x, &g, [1, 2, h, w]),
-            );
+            // Both copies of the avx512_fn! kernels: the AVX-512 one (on
+            // this machine) and the portable one.
+            let run = |portable: bool| {
+                crate::ops::simd::FORCE_PORTABLE.store(portable, Ordering::Relaxed);
+                let out = (
+                    op.fwd_plane(&x, [1, 2, h, w]),
+                    op.bwd_plane(&x, &g, [1, 2, h, w]),
+                );
+                crate::ops::simd::FORCE_PORTABLE.store(false, Ordering::Relaxed);
+                out
+            };
+            let ((y, gx), (y_portable, gx_portable)) = (run(false), run(true));
             let (mut y_ref, mut gx_ref) = (vec![0f32; y.len()], vec![0f32; x.len()]);
             for p in 0..2 {
                 let plane = &x[p * h * w..(p + 1) * h * w];
@@ -451,6 +475,8 @@ mod tests {
                 |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(u, v)| u.to_bits() == v.to_bits());
             assert!(same(&y, &y_ref), "forward {h}x{w}");
             assert!(same(&gx, &gx_ref), "backward {h}x{w}");
+            assert!(same(&y_portable, &y_ref), "portable forward {h}x{w}");
+            assert!(same(&gx_portable, &gx_ref), "portable backward {h}x{w}");
         }
     }
 

@@ -18,6 +18,7 @@ pub mod cross_entropy;
 pub mod gemm;
 pub mod im2col;
 pub mod maxpool;
+mod simd;
 
 pub use conv2d::{conv2d, conv2d_stock, Conv2dOp};
 pub use conv_transpose2d::{conv_transpose2d, conv_transpose2d_stock, ConvTranspose2dOp};
