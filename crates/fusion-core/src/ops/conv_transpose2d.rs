@@ -19,7 +19,7 @@
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::cpu::{
-    f32_slice, fill_bias, par_ranges_mut, relu_grad_and_bias, relu_in_place, split_gradients,
+    f32_slice, fill_bias, par_zeroed, relu_grad_and_bias, relu_in_place, split_gradients,
     tensor_f32, threads_per_sample, transpose_add, with_scratch,
 };
 use super::gemm::{matmul_threads, Mat};
@@ -134,9 +134,8 @@ impl CustomOp3 for ConvTranspose2dOp {
         let per_in = d.ci * n;
         let per_out = d.g.input_len();
         let plane = d.g.h * d.g.w;
-        let mut y = vec![0.0f32; d.b * per_out];
         let threads = threads_per_sample(d.b);
-        par_ranges_mut(d.b, &mut y, per_out, |range, part| {
+        let (y, _) = par_zeroed(d.b, per_out, 0, |range, part| {
             for (y_b, i) in part.chunks_exact_mut(per_out).zip(range) {
                 let x_b = &x[i * per_in..(i + 1) * per_in];
                 with_scratch([rows * n], |[col]| {
@@ -217,12 +216,10 @@ impl CustomOp3 for ConvTranspose2dBackward {
         let plane = d.g.h * d.g.w;
         let dx_len = if self.need_dx { d.b * per_in } else { 0 };
         let dw_len = d.ci * rows;
-        let mut out = vec![0.0f32; dx_len + dw_len + co];
-        let (dx_all, dwb) = out.split_at_mut(dx_len);
         let relu = self.op.relu;
         let threads = threads_per_sample(d.b);
         let dx_per = if self.need_dx { per_in } else { 0 };
-        let partials: Vec<Vec<f32>> = par_ranges_mut(d.b, dx_all, dx_per, |range, dx_chunk| {
+        let (mut out, partials) = par_zeroed(d.b, dx_per, dw_len + co, |range, dx_chunk| {
             let mut acc = vec![0.0f32; dw_len + co];
             let (dw, db) = acc.split_at_mut(dw_len);
             // dW^T [Co k k, Ci], transposed into dW once per range.
@@ -248,8 +245,10 @@ impl CustomOp3 for ConvTranspose2dBackward {
             transpose_add(&dwt, rows, d.ci, dw);
             acc
         });
+        debug_assert_eq!(out.len(), dx_len);
+        out.resize(dx_len + dw_len + co, 0.0);
         for p in &partials {
-            for (a, v) in dwb.iter_mut().zip(p) {
+            for (a, v) in out[dx_len..].iter_mut().zip(p) {
                 *a += v;
             }
         }

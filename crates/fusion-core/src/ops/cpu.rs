@@ -2,6 +2,7 @@
 //! storages, per-thread scratch buffers, and the batch split over rayon's threads.
 
 use std::cell::RefCell;
+use std::mem::MaybeUninit;
 use std::ops::Range;
 
 use candle_core::backend::BackendStorage;
@@ -121,6 +122,34 @@ pub fn par_ranges_mut<T: Send, E: Send>(
         .zip(parts.into_par_iter())
         .map(|(r, p)| f(r, p))
         .collect()
+}
+
+/// A new vector of `n * per` zeros (`E::default()`) on which `f` runs as in
+/// [`par_ranges_mut`], each thread zeroing its own part first: a `vec![0.0;
+/// ..]` would have the calling thread `memset` the whole output while the
+/// other threads wait (5% of the seg step's samples at 2 threads). Capacity
+/// for `extra` more elements is reserved, for a caller that appends a tail.
+pub fn par_zeroed<T: Send, E: Copy + Default + Send>(
+    n: usize,
+    per: usize,
+    extra: usize,
+    f: impl Fn(Range<usize>, &mut [E]) -> T + Sync,
+) -> (Vec<E>, Vec<T>) {
+    let len = n * per;
+    let mut v = Vec::<E>::with_capacity(len + extra);
+    let results = par_ranges_mut(n, &mut v.spare_capacity_mut()[..len], per, |range, part| {
+        part.fill(MaybeUninit::new(E::default()));
+        // SAFETY: every element of `part` was initialised on the line above,
+        // and `MaybeUninit<E>` has the size and alignment of `E`.
+        let part = unsafe { &mut *(part as *mut [MaybeUninit<E>] as *mut [E]) };
+        (part.len(), f(range, part))
+    });
+    let written: usize = results.iter().map(|(l, _)| l).sum();
+    assert_eq!(written, len, "par_zeroed: the parts must cover the vector");
+    // SAFETY: the parts are disjoint pieces of `v`'s first `len` elements
+    // (split_at_mut) with `len` elements in all, so each was initialised.
+    unsafe { v.set_len(len) };
+    (v, results.into_iter().map(|(_, r)| r).collect())
 }
 
 /// Lanes of the partial sums below: enough independent accumulators for the
@@ -327,5 +356,25 @@ mod tests {
             let all: Vec<usize> = r.into_iter().flatten().collect();
             assert_eq!(all, (0..n).collect::<Vec<_>>());
         }
+    }
+
+    #[test]
+    fn par_zeroed_gives_zeroed_parts_in_order_and_reserves_the_tail() {
+        for n in [0usize, 1, 2, 3, 17] {
+            let (v, firsts) = par_zeroed(n, 3, 5, |range, part: &mut [f32]| {
+                assert!(part.iter().all(|&x| x == 0.0));
+                assert_eq!(part.len(), range.len() * 3);
+                for (chunk, i) in part.chunks_exact_mut(3).zip(range.clone()) {
+                    chunk[1] = i as f32;
+                }
+                range.start
+            });
+            let want: Vec<f32> = (0..n).flat_map(|i| [0.0, i as f32, 0.0]).collect();
+            assert_eq!(v, want, "n = {n}");
+            assert!(v.capacity() >= 3 * n + 5);
+            assert!(firsts.windows(2).all(|w| w[0] < w[1]));
+        }
+        let (empty, _) = par_zeroed::<(), f64>(4, 0, 0, |_, part| assert!(part.is_empty()));
+        assert!(empty.is_empty());
     }
 }

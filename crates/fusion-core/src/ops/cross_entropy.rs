@@ -23,7 +23,7 @@ use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 
 use std::sync::Mutex;
 
-use super::cpu::{f32_slice, par_ranges, par_ranges_mut};
+use super::cpu::{f32_slice, par_ranges, par_zeroed};
 use super::simd::avx512_fn;
 
 const NAME: &str = "fusion-pixel-cross-entropy";
@@ -245,8 +245,7 @@ impl CustomOp1 for PixelCrossEntropy {
         let partials = if self.with_grad {
             // The gradient for an upstream 1 (`loss.backward()`), kept for `bwd`.
             let scale = (1.0 / self.weight_sum()) as f32;
-            let mut dz = vec![0f32; b * c * n];
-            let partials = par_ranges_mut(b, &mut dz, c * n, |range, part| {
+            let (dz, partials) = par_zeroed(b, c * n, 0, |range, part| {
                 self.kernel(z, (c, n), range, Some(part), scale)
             });
             if let Ok(mut cache) = self.grad.lock() {
@@ -293,8 +292,7 @@ impl CustomOp1 for PixelCrossEntropyBackward<'_> {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (b, c, n) = self.op.dims(l)?;
         let z = f32_slice(s, l, NAME, "logits")?;
-        let mut dz = vec![0f32; b * c * n];
-        par_ranges_mut(b, &mut dz, c * n, |range, part| {
+        let (dz, _) = par_zeroed(b, c * n, 0, |range, part| {
             self.op.kernel(z, (c, n), range, Some(part), self.scale)
         });
         Ok((CpuStorage::F32(dz), l.shape().clone()))

@@ -20,7 +20,7 @@ use candle_core::{
     bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, WithDType,
 };
 
-use super::cpu::par_ranges_mut;
+use super::cpu::par_zeroed;
 use super::simd::avx512_fn;
 
 /// Max-pool of the paper's depth net: kernel 2, stride 2.
@@ -92,8 +92,7 @@ impl MaxPool2d {
             (h - self.kernel) / self.stride + 1,
             (w - self.kernel) / self.stride + 1,
         );
-        let mut out = vec![T::ZERO; b * c * ho * wo];
-        par_ranges_mut(b * c, &mut out, ho * wo, |planes, part| {
+        let (out, _) = par_zeroed(b * c, ho * wo, 0, |planes, part: &mut [T]| {
             for (o, p) in part.chunks_exact_mut(ho * wo).zip(planes) {
                 let plane = &x[p * h * w..(p + 1) * h * w];
                 if self.kernel == 2 && self.stride == 2 {
@@ -116,8 +115,7 @@ impl MaxPool2d {
             (h - self.kernel) / self.stride + 1,
             (w - self.kernel) / self.stride + 1,
         );
-        let mut grad_in = vec![T::ZERO; b * c * h * w];
-        par_ranges_mut(b * c, &mut grad_in, h * w, |planes, part| {
+        let (grad_in, _) = par_zeroed(b * c, h * w, 0, |planes, part: &mut [T]| {
             for (gi, p) in part.chunks_exact_mut(h * w).zip(planes) {
                 let plane = &x[p * h * w..(p + 1) * h * w];
                 let go = &grad_out[p * ho * wo..(p + 1) * ho * wo];
@@ -307,7 +305,7 @@ impl CustomOp2 for MaxPool2dBackward {
 
 /// The two float operations the kernels need, for f32 and f64.
 mod num_like {
-    pub trait Float: Copy + PartialOrd + std::ops::AddAssign + Send + Sync {
+    pub trait Float: Copy + Default + PartialOrd + std::ops::AddAssign + Send + Sync {
         const ZERO: Self;
         fn is_nan_(self) -> bool;
     }
