@@ -685,6 +685,6 @@ fn shipped_configs_parse_strictly_and_every_key_is_commented() {
             n += 1;
         }
     }
-    // Per profile: datagen, seg, depth, 8 fusion heads, eval.
-    assert_eq!(n, 3 * 12);
+    // Per profile: datagen, seg, depth, 9 fusion heads, eval.
+    assert_eq!(n, 3 * 13);
 }
