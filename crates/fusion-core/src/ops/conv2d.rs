@@ -20,9 +20,9 @@ use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::cpu::{
     f32_slice, fill_bias, par_zeroed, relu_grad_and_bias, relu_in_place, split_gradients,
-    tensor_f32, threads_per_sample, transpose_add, with_scratch,
+    tensor_f32, transpose_add, with_scratch,
 };
-use super::gemm::{matmul_threads, Mat};
+use super::gemm::{matmul, Mat};
 use super::im2col::Geometry;
 
 /// `relu?(conv2d(x, weight) + bias)`, trainable. Custom kernel for contiguous
@@ -114,12 +114,11 @@ impl Conv2dOp {
 /// Forward of one sample: `y_b [Co, Ho Wo]`.
 fn forward_sample(d: &Dims, relu: bool, x_b: &[f32], w: &[f32], bias: &[f32], y_b: &mut [f32]) {
     let (kk, n) = (d.g.rows(), d.g.cols());
-    let threads = threads_per_sample(d.b);
     with_scratch([kk * n], |[col]| {
         d.g.im2col(x_b, col);
         fill_bias(y_b, bias, n);
         let (w, col) = (Mat::rows(w, d.co, kk), Mat::rows(col, kk, n));
-        matmul_threads(y_b, w, col, true, threads);
+        matmul(y_b, w, col, true);
     });
     if relu {
         relu_in_place(y_b);
@@ -218,7 +217,6 @@ impl CustomOp3 for Conv2dBackward {
         let dx_len = if self.need_dx { d.b * per_in } else { 0 };
         let dw_len = d.co * kk;
         let relu = self.op.relu;
-        let threads = threads_per_sample(d.b);
         // One dx part per range of samples; each returns its dW/db partial.
         let dx_per = if self.need_dx { per_in } else { 0 };
         let (mut out, partials) = par_zeroed(d.b, dx_per, dw_len + d.co, |range, dx_chunk| {
@@ -236,11 +234,11 @@ impl CustomOp3 for Conv2dBackward {
                     // transposed so that `gemm` repacks g (Co rows) rather
                     // than col (kk = Ci k k rows, 8x more in the seg net).
                     let (colm, gt) = (Mat::rows(col, kk, n), Mat::cols(g, n, d.co));
-                    matmul_threads(&mut dwt, colm, gt, true, threads);
+                    matmul(&mut dwt, colm, gt, true);
                     if self.need_dx {
                         // dcol [kk, n] = W^T [kk, Co] * g [Co, n]
                         let (wt, gm) = (Mat::cols(&w, kk, d.co), Mat::rows(g, d.co, n));
-                        matmul_threads(dcol, wt, gm, false, threads);
+                        matmul(dcol, wt, gm, false);
                         let dx_b = &mut dx_chunk[j * per_in..(j + 1) * per_in];
                         d.g.col2im(dcol, dx_b);
                     }

@@ -20,9 +20,9 @@ use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::cpu::{
     f32_slice, fill_bias, par_zeroed, relu_grad_and_bias, relu_in_place, split_gradients,
-    tensor_f32, threads_per_sample, transpose_add, with_scratch,
+    tensor_f32, transpose_add, with_scratch,
 };
-use super::gemm::{matmul_threads, Mat};
+use super::gemm::{matmul, Mat};
 use super::im2col::Geometry;
 
 /// `relu?(conv_transpose2d(x, weight) + bias)`, trainable. Custom kernel for
@@ -134,14 +134,13 @@ impl CustomOp3 for ConvTranspose2dOp {
         let per_in = d.ci * n;
         let per_out = d.g.input_len();
         let plane = d.g.h * d.g.w;
-        let threads = threads_per_sample(d.b);
         let (y, _) = par_zeroed(d.b, per_out, 0, |range, part| {
             for (y_b, i) in part.chunks_exact_mut(per_out).zip(range) {
                 let x_b = &x[i * per_in..(i + 1) * per_in];
                 with_scratch([rows * n], |[col]| {
                     // col [Co k k, H W] = W^T [Co k k, Ci] * x_b [Ci, H W]
                     let (wt, x_b) = (Mat::cols(w, rows, d.ci), Mat::rows(x_b, d.ci, n));
-                    matmul_threads(col, wt, x_b, false, threads);
+                    matmul(col, wt, x_b, false);
                     fill_bias(y_b, bias, plane);
                     d.g.col2im(col, y_b);
                 });
@@ -217,7 +216,6 @@ impl CustomOp3 for ConvTranspose2dBackward {
         let dx_len = if self.need_dx { d.b * per_in } else { 0 };
         let dw_len = d.ci * rows;
         let relu = self.op.relu;
-        let threads = threads_per_sample(d.b);
         let dx_per = if self.need_dx { per_in } else { 0 };
         let (mut out, partials) = par_zeroed(d.b, dx_per, dw_len + co, |range, dx_chunk| {
             let mut acc = vec![0.0f32; dw_len + co];
@@ -233,12 +231,12 @@ impl CustomOp3 for ConvTranspose2dBackward {
                     // dW^T [Co k k, Ci] += dcol [Co k k, H W] * x_b^T [H W, Ci]:
                     // transposed so that `gemm` repacks x_b, not dcol (8x larger).
                     let (dcolm, xt) = (Mat::rows(dcol, rows, n), Mat::cols(x_b, n, d.ci));
-                    matmul_threads(&mut dwt, dcolm, xt, true, threads);
+                    matmul(&mut dwt, dcolm, xt, true);
                     if self.need_dx {
                         // dx_b [Ci, H W] = W [Ci, Co k k] * dcol [Co k k, H W]
                         let dx_b = &mut dx_chunk[j * per_in..(j + 1) * per_in];
                         let (wm, dcolm) = (Mat::rows(&w, d.ci, rows), Mat::rows(dcol, rows, n));
-                        matmul_threads(dx_b, wm, dcolm, false, threads);
+                        matmul(dx_b, wm, dcolm, false);
                     }
                 }
             });

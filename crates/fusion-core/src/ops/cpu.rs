@@ -79,12 +79,8 @@ pub fn batch_ranges(n: usize) -> Vec<Range<usize>> {
     (0..n).step_by(per).map(|a| a..(a + per).min(n)).collect()
 }
 
-/// Threads each sample's products may use: the threads left over when a
-/// batch of `n` has fewer samples than threads (batch-1 inference), else 1.
-/// Those products use `gemm`'s own split over rayon's pool.
-pub fn threads_per_sample(n: usize) -> usize {
-    (pool_threads() / n.max(1)).max(1)
-}
+/// Outputs smaller than this (elements) are filled on the calling thread.
+pub const SERIAL_BELOW: usize = 1 << 15;
 
 /// Runs `f` on each range of [`batch_ranges`]`(n)` in parallel; the results
 /// come back in range order (so reductions over them are deterministic).
@@ -94,7 +90,8 @@ pub fn par_ranges<T: Send>(n: usize, f: impl Fn(Range<usize>) -> T + Sync) -> Ve
 
 /// As [`par_ranges`], with each range's own part of `out` (`per` elements per
 /// item, `out.len() >= n * per`; `per = 0` gives empty parts). A single
-/// range runs on the calling thread.
+/// range, or fewer than [`SERIAL_BELOW`] output elements in all (with `per >
+/// 0`), runs on the calling thread, range by range.
 pub fn par_ranges_mut<T: Send, E: Send>(
     n: usize,
     out: &mut [E],
@@ -109,7 +106,10 @@ pub fn par_ranges_mut<T: Send, E: Send>(
         parts.push(head);
         rest = tail;
     }
-    if ranges.len() <= 1 {
+    // Small outputs (a batch-1 pool: 5 x 31 x 31) cost less on this thread
+    // than waking another: with 2 threads, batch-1 inference took 1.46 ms
+    // against 0.80 ms with 1, mostly in wake-ups.
+    if ranges.len() <= 1 || (per > 0 && n * per < SERIAL_BELOW) {
         return ranges
             .into_iter()
             .zip(parts)

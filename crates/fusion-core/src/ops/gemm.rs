@@ -4,11 +4,11 @@
 //! `gemm` is built with its `x86-v4` feature (workspace `Cargo.toml`), so it
 //! picks its AVX-512 micro-kernels at run time when the CPU has them
 //! (`is_x86_feature_detected!("avx512f")` inside `gemm`), else FMA/AVX2, else
-//! scalar. The kernels mostly call it single-threaded: the convolutions split
-//! the batch over rayon's threads instead (`super::cpu::par_ranges_mut`), which suits their many small
-//! products; with fewer samples than threads (batch-1 inference) they give
-//! each product the spare threads ([`matmul_threads`], `gemm`'s own split,
-//! which it skips for small products).
+//! scalar. The kernels call it single-threaded: the convolutions split the
+//! batch over rayon's threads instead (`super::cpu::par_ranges_mut`), which
+//! suits their many small products. Giving a batch-1 sample's products the
+//! spare thread ([`matmul_threads`], `gemm`'s own split) made 2-thread
+//! inference slower, not faster (wake-ups cost more than the split saved).
 
 /// A read-only matrix view over a contiguous buffer: element `(i, j)` is
 /// `data[i * rs + j * cs]`. Built only through [`Mat::rows`] and [`Mat::cols`],
