@@ -52,23 +52,22 @@ pub struct TrainArgs {
 pub fn train_stage(
     args: &TrainArgs,
     opts: fusion_core::stages::RunOptions,
-    up_to_date: impl FnOnce(
-        &std::path::Path,
-        &fusion_core::stages::RunOptions,
-    ) -> fusion_core::Result<bool>,
-    run: impl FnOnce(&std::path::Path, &fusion_core::stages::RunOptions) -> fusion_core::Result<()>,
+    up_to_date: impl FnOnce(&std::path::Path, &fusion_core::stages::RunOptions) -> fusion_core::Result<bool>
+        + Send,
+    run: impl FnOnce(&std::path::Path, &fusion_core::stages::RunOptions) -> fusion_core::Result<()>
+        + Send,
 ) -> ExitCode {
     let opts = fusion_core::stages::RunOptions {
         resume: args.resume,
         stop_after: args.stop_after,
         ..opts
     };
-    finish((|| {
+    finish(fusion_core::runtime::run_on_pool(|| {
         if args.reuse && up_to_date(&args.config, &opts)? {
             println!("{}: up to date", args.config.display());
             return Ok(());
         }
         run(&args.config, &opts)?;
         Ok(())
-    })())
+    }))
 }

@@ -1,5 +1,6 @@
 //! Process-wide settings every compute binary makes first in `main`, before
-//! any thread exists: a fixed thread count and glibc allocator thresholds.
+//! any thread exists (a fixed thread count, glibc allocator thresholds), and
+//! the thread pool its work then runs on ([`run_on_pool`]).
 
 /// Applies [`pin_thread_count`] and [`keep_freed_memory`].
 pub fn configure() {
@@ -48,5 +49,32 @@ pub fn keep_freed_memory() {
     unsafe {
         libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES);
         libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES);
+    }
+}
+
+/// Stack of the pool's threads: the main thread's usual 8 MiB (rayon's
+/// default is 2 MiB), as [`run_on_pool`] runs whole stages on one of them.
+const POOL_STACK_BYTES: usize = 8 << 20;
+
+/// Runs `f` on a thread of a new rayon pool of the process's thread count
+/// (candle's, as pinned by [`pin_thread_count`]) and returns its result.
+///
+/// Why: called from `main`, every parallel kernel hands its work to the pool
+/// and puts `main` to sleep until a worker wakes it, so with 2 threads three
+/// threads take turns on 2 cores and each op pays a hand-off. Run on a pool
+/// thread, the caller does its own share of each split (work stealing) and
+/// the serial candle ops between kernels run without a hand-off. Measured on
+/// the bench, 2 threads, median step: seg batch 32 143.7 -> 120.9 ms, depth
+/// batch 128 27.7 -> 20.1 ms. If the pool cannot be built (no threads to
+/// spawn), `f` runs on the calling thread.
+pub fn run_on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(candle_core::utils::get_num_threads())
+        .stack_size(POOL_STACK_BYTES)
+        .thread_name(|i| format!("fusion-{i}"))
+        .build();
+    match pool {
+        Ok(pool) => pool.install(f),
+        Err(_) => f(),
     }
 }

@@ -61,5 +61,6 @@ fn run(args: Args) -> anyhow::Result<()> {
 
 fn main() -> ExitCode {
     fusion_core::runtime::configure();
-    fusion_cli::finish(run(Args::parse()))
+    let args = Args::parse();
+    fusion_cli::finish(fusion_core::runtime::run_on_pool(|| run(args)))
 }

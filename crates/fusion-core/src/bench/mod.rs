@@ -186,7 +186,10 @@ pub fn run_worker(spec: &WorkerSpec) -> Result<()> {
             msg: format!("candle sees {got} threads (RAYON_NUM_THREADS not applied)"),
         });
     }
-    let run = workloads::run_all(&spec.options, spec.threads, spec.kernels)?;
+    // On a pool thread, as the stage binaries run (runtime::run_on_pool).
+    let run = crate::runtime::run_on_pool(|| {
+        workloads::run_all(&spec.options, spec.threads, spec.kernels)
+    })?;
     let text = serde_json::to_string_pretty(&run).map_err(|source| BenchError::Json {
         path: spec.out.clone(),
         source,
