@@ -143,24 +143,10 @@ fn block_max_sum(z: &[f32], c: usize, n: usize, p0: usize, m: &mut [f32], s: &mu
     }
 }
 
-impl PixelCrossEntropy {
+avx512_fn! {
     /// Weighted NLL sum over the samples `range`; with `grad` (that range's
     /// part of `dz`, `[len, C, n]`) also `dz = scale w[t] (softmax - onehot)`
     /// in the same pass, each `exp` taken once.
-    fn kernel(
-        &self,
-        z: &[f32],
-        dims: (usize, usize),
-        range: std::ops::Range<usize>,
-        grad: Option<&mut [f32]>,
-        scale: f32,
-    ) -> f64 {
-        ce_kernel(self, z, dims, range, grad, scale)
-    }
-}
-
-avx512_fn! {
-    /// [`PixelCrossEntropy::kernel`]'s body.
     fn ce_kernel(
         ce: &PixelCrossEntropy,
         z: &[f32],
@@ -246,14 +232,14 @@ impl CustomOp1 for PixelCrossEntropy {
             // The gradient for an upstream 1 (`loss.backward()`), kept for `bwd`.
             let scale = (1.0 / self.weight_sum()) as f32;
             let (dz, partials) = par_zeroed(b, c * n, 0, |range, part| {
-                self.kernel(z, (c, n), range, Some(part), scale)
+                ce_kernel(self, z, (c, n), range, Some(part), scale)
             });
             if let Ok(mut cache) = self.grad.lock() {
                 *cache = Some(dz);
             }
             partials
         } else {
-            par_ranges(b, |range| self.kernel(z, (c, n), range, None, 0.0))
+            par_ranges(b, |range| ce_kernel(self, z, (c, n), range, None, 0.0))
         };
         let loss = partials.iter().sum::<f64>() / self.weight_sum();
         Ok((CpuStorage::F32(vec![loss as f32]), Shape::from(())))
@@ -293,7 +279,7 @@ impl CustomOp1 for PixelCrossEntropyBackward<'_> {
         let (b, c, n) = self.op.dims(l)?;
         let z = f32_slice(s, l, NAME, "logits")?;
         let (dz, _) = par_zeroed(b, c * n, 0, |range, part| {
-            self.op.kernel(z, (c, n), range, Some(part), self.scale)
+            ce_kernel(self.op, z, (c, n), range, Some(part), self.scale)
         });
         Ok((CpuStorage::F32(dz), l.shape().clone()))
     }

@@ -7,7 +7,7 @@
 //! scalar. The kernels call it single-threaded: the convolutions split the
 //! batch over rayon's threads instead (`super::cpu::par_ranges_mut`), which
 //! suits their many small products. Giving a batch-1 sample's products the
-//! spare thread ([`matmul_threads`], `gemm`'s own split) made 2-thread
+//! spare thread (`gemm`'s own split, removed in session 3) made 2-thread
 //! inference slower, not faster (wake-ups cost more than the split saved).
 
 /// A read-only matrix view over a contiguous buffer: element `(i, j)` is
@@ -53,17 +53,6 @@ impl<'a> Mat<'a> {
 /// `accumulate` adds to `dst`'s values; otherwise they are overwritten (and may
 /// be anything, NaN included).
 pub fn matmul(dst: &mut [f32], lhs: Mat<'_>, rhs: Mat<'_>, accumulate: bool) {
-    matmul_threads(dst, lhs, rhs, accumulate, 1)
-}
-
-/// [`matmul`] split over up to `threads` of rayon's threads (1: this thread only).
-pub fn matmul_threads(
-    dst: &mut [f32],
-    lhs: Mat<'_>,
-    rhs: Mat<'_>,
-    accumulate: bool,
-    threads: usize,
-) {
     let (m, k, n) = (lhs.m, lhs.n, rhs.n);
     assert_eq!(rhs.m, k, "gemm: inner dimensions {k} and {}", rhs.m);
     assert!(dst.len() >= m * n, "gemm: dst {} < {m}x{n}", dst.len());
@@ -102,11 +91,7 @@ pub fn matmul_threads(
             false,
             false,
             false,
-            if threads > 1 {
-                gemm::Parallelism::Rayon(threads)
-            } else {
-                gemm::Parallelism::None
-            },
+            gemm::Parallelism::None,
         )
     }
 }
@@ -159,12 +144,9 @@ mod tests {
                 matmul(&mut got, lhs, rhs, false);
                 let mut acc = vec![1.0; m * n];
                 matmul(&mut acc, lhs, rhs, true);
-                let mut par = vec![f32::NAN; m * n];
-                matmul_threads(&mut par, lhs, rhs, false, 2);
                 for i in 0..m * n {
                     assert!((got[i] - want[i]).abs() < 1e-4, "{m}x{k}x{n} [{i}]");
                     assert!((acc[i] - want[i] - 1.0).abs() < 1e-4, "{m}x{k}x{n} [{i}]");
-                    assert!((par[i] - want[i]).abs() < 1e-4, "{m}x{k}x{n} [{i}]");
                 }
             }
         }
