@@ -12,7 +12,7 @@ use candle_nn::{VarBuilder, VarMap};
 use fusion_core::models::{init_pytorch_default, DepthNet, DepthNetConfig, SegNet, SegNetConfig};
 use fusion_core::ops::{conv2d, conv2d_stock, conv_transpose2d, conv_transpose2d_stock, Kernels};
 use fusion_core::train::{
-    huber, pixel_cross_entropy_stock, pixel_cross_entropy_with, AdamW, AdamWConfig,
+    huber, pixel_cross_entropy_stock, pixel_cross_entropy_with, AdamW, AdamWConfig, Gradients,
 };
 use fusion_sim::Rng;
 
@@ -256,6 +256,64 @@ fn seg_net_trains_to_the_same_loss_with_either_kernels() {
     for (i, (a, b)) in fused.iter().zip(&stock).enumerate() {
         assert!((a - b).abs() <= 1e-4 * b.abs(), "step {i}: {a} vs {b}");
     }
+}
+
+#[test]
+fn fused_seg_step_matches_the_graph_loss_and_every_gradient() {
+    // Batch 1 (one thread's share), 3 (uneven split over 2 threads) and 8;
+    // without and with class weights; u8 and u32 targets. The graph runs the
+    // same per-sample kernels op by op (and candle's matmul for the dense
+    // layers), so only the order of float additions differs.
+    let mut rng = Rng::new(41);
+    let (vm, net) = build(9, |vb| SegNet::new(&SegNetConfig::default(), vb));
+    let wts: Vec<f32> = (0..8).map(|_| rng.range(0.2, 3.0) as f32).collect();
+    let wt = Tensor::new(wts.as_slice(), &Device::Cpu).unwrap();
+    let vars = vm.all_vars();
+    assert_eq!(vars.len(), 20, "10 layers, weight and bias each");
+    for (b, weights, wide) in [(1, None, false), (3, Some(&wt), true), (8, None, true)] {
+        let x = randn(&mut rng, &[b, 3, 128, 128], 1.0);
+        let ids: Vec<u8> = (0..b * 128 * 128).map(|_| rng.below(8) as u8).collect();
+        let t8 = Tensor::from_vec(ids, (b, 128, 128), &Device::Cpu).unwrap();
+        let t = if wide {
+            t8.to_dtype(DType::U32).unwrap()
+        } else {
+            t8
+        };
+        let graph =
+            pixel_cross_entropy_with(&net.forward(&x).unwrap(), &t, weights, Kernels::Fused)
+                .unwrap();
+        let want = graph.backward().unwrap();
+        let (loss, got) = net.fused_loss_and_grads(&x, &t, weights).unwrap().unwrap();
+        let l = graph.to_scalar::<f32>().unwrap();
+        assert!(
+            (loss - l).abs() <= 1e-5 * l.abs(),
+            "batch {b}: loss {loss} vs {l}"
+        );
+        assert_eq!(got.len(), vars.len(), "batch {b}: a gradient per variable");
+        for (i, v) in vars.iter().enumerate() {
+            let (g, w) = (got.of(v).unwrap(), want.get(v).unwrap());
+            let e = rel_diff(g, w);
+            assert!(
+                e <= 1e-4,
+                "batch {b}, variable {i} {:?}: off by {e}",
+                v.dims()
+            );
+        }
+    }
+    // Where it does not apply, the caller is told to use the graph.
+    let cfg = SegNetConfig {
+        kernels: Kernels::Candle,
+        ..Default::default()
+    };
+    let (_, stock) = build(9, |vb| SegNet::new(&cfg, vb));
+    let x = Tensor::zeros((1, 3, 128, 128), DType::F32, &Device::Cpu).unwrap();
+    let t = Tensor::zeros((1, 128, 128), DType::U8, &Device::Cpu).unwrap();
+    assert!(stock.fused_loss_and_grads(&x, &t, None).unwrap().is_none());
+    // Bad targets are an error, not a panic.
+    let t_bad = Tensor::full(9u8, (1, 128, 128), &Device::Cpu).unwrap();
+    assert!(net.fused_loss_and_grads(&x, &t_bad, None).is_err());
+    let t_short = Tensor::zeros((1, 64, 128), DType::U8, &Device::Cpu).unwrap();
+    assert!(net.fused_loss_and_grads(&x, &t_short, None).is_err());
 }
 
 #[test]

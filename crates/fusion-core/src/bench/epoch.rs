@@ -39,9 +39,7 @@ use crate::data::cache::CachePolicy;
 use crate::data::{Dataset, LabelRemap};
 use crate::models::{DepthNet, DepthNetConfig, FusionConfig, FusionHead, SegNet, SegNetConfig};
 use crate::ops::Kernels;
-use crate::train::{
-    extract_features, huber, pixel_cross_entropy, AdamW, AdamWConfig, Images, Row, Source, Wanted,
-};
+use crate::train::{extract_features, huber, AdamW, AdamWConfig, Images, Row, Source, Wanted};
 
 /// Options of the epoch benchmark.
 #[derive(Debug, Clone)]
@@ -234,9 +232,7 @@ pub fn run(o: &EpochOptions) -> Result<EpochReport> {
     let (train_s, epoch_steps, timed_steps) = time_epoch(n, o.batch, o.steps, o.seed, |idx| {
         let x = images.rgb_batch(idx, &mut fbuf, &dev)?; // [B, 3, 128, 128]
         let y = images.label_batch(idx, &mut lbuf, &dev)?; // [B, 128, 128]
-        let loss = pixel_cross_entropy(&net.forward(&x)?, &y, None)?;
-        opt.backward_step(&loss)?;
-        Ok(loss.to_scalar::<f32>()?)
+        super::workloads::seg_step(&net, &mut opt, &x, &y)
     })?;
     drop(images);
     stages.push(StageEpoch {

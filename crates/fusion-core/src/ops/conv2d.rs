@@ -111,17 +111,103 @@ impl Conv2dOp {
     }
 }
 
-/// Forward of one sample: `y_b [Co, Ho Wo]`.
-fn forward_sample(d: &Dims, relu: bool, x_b: &[f32], w: &[f32], bias: &[f32], y_b: &mut [f32]) {
-    let (kk, n) = (d.g.rows(), d.g.cols());
-    with_scratch([kk * n], |[col]| {
-        d.g.im2col(x_b, col);
-        fill_bias(y_b, bias, n);
-        let (w, col) = (Mat::rows(w, d.co, kk), Mat::rows(col, kk, n));
-        matmul(y_b, w, col, true);
-    });
-    if relu {
-        relu_in_place(y_b);
+impl Dims {
+    fn sample(&self, relu: bool) -> ConvSample {
+        ConvSample {
+            co: self.co,
+            g: self.g,
+            relu,
+        }
+    }
+}
+
+/// One sample's conv, `x_b [Ci, H, W] -> y_b [Co, Ho, Wo]`: the kernels the
+/// op runs per sample, shared with whole-network steps ([`super::seg_step`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConvSample {
+    pub co: usize,
+    pub g: Geometry,
+    pub relu: bool,
+}
+
+impl ConvSample {
+    /// `None` when the kernel does not fit the input (see [`Geometry::conv`]).
+    pub fn new(
+        ci: usize,
+        side: usize,
+        co: usize,
+        k: usize,
+        s: usize,
+        p: usize,
+        relu: bool,
+    ) -> Option<Self> {
+        Some(Self {
+            co,
+            g: Geometry::conv(ci, side, side, k, s, p)?,
+            relu,
+        })
+    }
+
+    /// Elements of one input sample.
+    pub fn in_len(&self) -> usize {
+        self.g.input_len()
+    }
+
+    /// Elements of one output sample.
+    pub fn out_len(&self) -> usize {
+        self.co * self.g.cols()
+    }
+
+    /// Elements of the weight `[Co, Ci, k, k]`.
+    pub fn weight_len(&self) -> usize {
+        self.co * self.g.rows()
+    }
+
+    /// `y_b = relu?(W col(x_b) + bias)`.
+    pub fn forward(&self, x_b: &[f32], w: &[f32], bias: &[f32], y_b: &mut [f32]) {
+        let (kk, n) = (self.g.rows(), self.g.cols());
+        with_scratch([kk * n], |[col]| {
+            self.g.im2col(x_b, col);
+            fill_bias(y_b, bias, n);
+            let (w, col) = (Mat::rows(w, self.co, kk), Mat::rows(col, kk, n));
+            matmul(y_b, w, col, true);
+        });
+        if self.relu {
+            relu_in_place(y_b);
+        }
+    }
+
+    /// Backward from the output `y_b` and its gradient `gy_b`: adds this
+    /// sample's `dW^T` (`[Ci k k, Co]`, transposed, see below) to `dwt` and
+    /// its bias gradient to `db`; writes the input gradient to `dx_b` if given.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(
+        &self,
+        x_b: &[f32],
+        y_b: &[f32],
+        gy_b: &[f32],
+        w: &[f32],
+        dwt: &mut [f32],
+        db: &mut [f32],
+        dx_b: Option<&mut [f32]>,
+    ) {
+        let (kk, n) = (self.g.rows(), self.g.cols());
+        with_scratch([kk * n, self.out_len()], |[col, g]| {
+            relu_grad_and_bias(gy_b, y_b, self.relu, n, g, db);
+            self.g.im2col(x_b, col);
+            // dW^T [kk, Co] += col [kk, n] * g^T [n, Co]: computed transposed
+            // so that `gemm` repacks g (Co rows) rather than col (kk = Ci k k
+            // rows, 8x more in the seg net).
+            let (colm, gt) = (Mat::rows(col, kk, n), Mat::cols(g, n, self.co));
+            matmul(dwt, colm, gt, true);
+            if let Some(dx_b) = dx_b {
+                // dcol [kk, n] = W^T [kk, Co] * g [Co, n], into col's buffer.
+                let (wt, gm) = (Mat::cols(w, kk, self.co), Mat::rows(g, self.co, n));
+                matmul(col, wt, gm, false);
+                dx_b.fill(0.0);
+                self.g.col2im(col, dx_b);
+            }
+        });
     }
 }
 
@@ -143,12 +229,12 @@ impl CustomOp3 for Conv2dOp {
         let x = f32_slice(s1, l1, NAME, "input")?;
         let w = f32_slice(s2, l2, NAME, "weight")?;
         let bias = f32_slice(s3, l3, NAME, "bias")?;
-        let per_out = d.co * d.g.cols();
-        let per_in = d.g.input_len();
+        let sample = d.sample(self.relu);
+        let (per_in, per_out) = (sample.in_len(), sample.out_len());
         let (y, _) = par_zeroed(d.b, per_out, 0, |range, part| {
             for (y_b, i) in part.chunks_exact_mut(per_out).zip(range) {
                 let x_b = &x[i * per_in..(i + 1) * per_in];
-                forward_sample(&d, self.relu, x_b, w, bias, y_b);
+                sample.forward(x_b, w, bias, y_b);
             }
         });
         Ok((CpuStorage::F32(y), Shape::from((d.b, d.co, d.g.ho, d.g.wo))))
@@ -212,38 +298,25 @@ impl CustomOp3 for Conv2dBackward {
         let x = f32_slice(s1, l1, NAME, "input")?;
         let y = f32_slice(s2, l2, NAME, "output")?;
         let gy = f32_slice(s3, l3, NAME, "gradient")?;
-        let (kk, n, per_in) = (d.g.rows(), d.g.cols(), d.g.input_len());
-        let per_out = d.co * n;
+        let sample = d.sample(self.op.relu);
+        let (kk, per_in, per_out) = (d.g.rows(), sample.in_len(), sample.out_len());
         let dx_len = if self.need_dx { d.b * per_in } else { 0 };
-        let dw_len = d.co * kk;
-        let relu = self.op.relu;
+        let dw_len = sample.weight_len();
         // One dx part per range of samples; each returns its dW/db partial.
         let dx_per = if self.need_dx { per_in } else { 0 };
         let (mut out, partials) = par_zeroed(d.b, dx_per, dw_len + d.co, |range, dx_chunk| {
             let mut acc = vec![0.0f32; dw_len + d.co];
             let (dw, db) = acc.split_at_mut(dw_len);
-            // dW^T [kk, Co], transposed into dW once per range (see below).
+            // dW^T [kk, Co], transposed into dW once per range.
             let mut dwt = vec![0.0f32; dw_len];
-            with_scratch([kk * n, per_out, kk * n], |[col, g, dcol]| {
-                for (j, i) in range.enumerate() {
-                    let x_b = &x[i * per_in..(i + 1) * per_in];
-                    let o = i * per_out..(i + 1) * per_out;
-                    relu_grad_and_bias(&gy[o.clone()], &y[o], relu, n, g, db);
-                    d.g.im2col(x_b, col);
-                    // dW^T [kk, Co] += col [kk, n] * g^T [n, Co]: computed
-                    // transposed so that `gemm` repacks g (Co rows) rather
-                    // than col (kk = Ci k k rows, 8x more in the seg net).
-                    let (colm, gt) = (Mat::rows(col, kk, n), Mat::cols(g, n, d.co));
-                    matmul(&mut dwt, colm, gt, true);
-                    if self.need_dx {
-                        // dcol [kk, n] = W^T [kk, Co] * g [Co, n]
-                        let (wt, gm) = (Mat::cols(&w, kk, d.co), Mat::rows(g, d.co, n));
-                        matmul(dcol, wt, gm, false);
-                        let dx_b = &mut dx_chunk[j * per_in..(j + 1) * per_in];
-                        d.g.col2im(dcol, dx_b);
-                    }
-                }
-            });
+            for (j, i) in range.enumerate() {
+                let o = i * per_out..(i + 1) * per_out;
+                let dx_b = self
+                    .need_dx
+                    .then(|| &mut dx_chunk[j * per_in..(j + 1) * per_in]);
+                let x_b = &x[i * per_in..(i + 1) * per_in];
+                sample.backward(x_b, &y[o.clone()], &gy[o], &w, &mut dwt, db, dx_b);
+            }
             transpose_add(&dwt, kk, d.co, dw);
             acc
         });

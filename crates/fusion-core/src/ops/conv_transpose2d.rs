@@ -112,6 +112,105 @@ impl ConvTranspose2dOp {
     }
 }
 
+impl Dims {
+    fn sample(&self, relu: bool) -> ConvTransposeSample {
+        ConvTransposeSample {
+            ci: self.ci,
+            g: self.g,
+            relu,
+        }
+    }
+}
+
+/// One sample's transposed conv, `x_b [Ci, H, W] -> y_b [Co, Ho, Wo]`: the
+/// kernels the op runs per sample, shared with whole-network steps
+/// ([`super::seg_step`]). `g` is the adjoint conv's geometry (from `[Co, Ho,
+/// Wo]` to `[Ci, H, W]`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ConvTransposeSample {
+    pub ci: usize,
+    pub g: Geometry,
+    pub relu: bool,
+}
+
+impl ConvTransposeSample {
+    /// From a `side x side` input; `None` when the sizes do not fit.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        ci: usize,
+        side: usize,
+        co: usize,
+        k: usize,
+        s: usize,
+        p: usize,
+        relu: bool,
+    ) -> Option<Self> {
+        let out = ((side.max(1) - 1) * s + k).checked_sub(2 * p)?;
+        let g = Geometry::conv(co, out, out, k, s, p)?;
+        (g.ho == side && g.wo == side && side > 0).then_some(Self { ci, g, relu })
+    }
+
+    /// Elements of one input sample.
+    pub fn in_len(&self) -> usize {
+        self.ci * self.g.cols()
+    }
+
+    /// Elements of one output sample.
+    pub fn out_len(&self) -> usize {
+        self.g.input_len()
+    }
+
+    /// Elements of the weight `[Ci, Co, k, k]`.
+    pub fn weight_len(&self) -> usize {
+        self.ci * self.g.rows()
+    }
+
+    /// `y_b = relu?(bias + col2im(W^T x_b))`.
+    pub fn forward(&self, x_b: &[f32], w: &[f32], bias: &[f32], y_b: &mut [f32]) {
+        let (rows, n) = (self.g.rows(), self.g.cols());
+        with_scratch([rows * n], |[col]| {
+            // col [Co k k, H W] = W^T [Co k k, Ci] * x_b [Ci, H W]
+            let (wt, x_b) = (Mat::cols(w, rows, self.ci), Mat::rows(x_b, self.ci, n));
+            matmul(col, wt, x_b, false);
+            fill_bias(y_b, bias, self.g.h * self.g.w);
+            self.g.col2im(col, y_b);
+        });
+        if self.relu {
+            relu_in_place(y_b);
+        }
+    }
+
+    /// Backward from the output `y_b` and its gradient `gy_b`: adds this
+    /// sample's `dW^T` (`[Co k k, Ci]`) to `dwt` and its bias gradient to
+    /// `db`; writes the input gradient to `dx_b` if given.
+    #[allow(clippy::too_many_arguments)]
+    pub fn backward(
+        &self,
+        x_b: &[f32],
+        y_b: &[f32],
+        gy_b: &[f32],
+        w: &[f32],
+        dwt: &mut [f32],
+        db: &mut [f32],
+        dx_b: Option<&mut [f32]>,
+    ) {
+        let (rows, n) = (self.g.rows(), self.g.cols());
+        with_scratch([self.out_len(), rows * n], |[g, dcol]| {
+            relu_grad_and_bias(gy_b, y_b, self.relu, self.g.h * self.g.w, g, db);
+            self.g.im2col(g, dcol);
+            // dW^T [Co k k, Ci] += dcol [Co k k, H W] * x_b^T [H W, Ci]:
+            // transposed so that `gemm` repacks x_b, not dcol (8x larger).
+            let (dcolm, xt) = (Mat::rows(dcol, rows, n), Mat::cols(x_b, n, self.ci));
+            matmul(dwt, dcolm, xt, true);
+            if let Some(dx_b) = dx_b {
+                // dx_b [Ci, H W] = W [Ci, Co k k] * dcol [Co k k, H W]
+                let (wm, dcolm) = (Mat::rows(w, self.ci, rows), Mat::rows(dcol, rows, n));
+                matmul(dx_b, wm, dcolm, false);
+            }
+        });
+    }
+}
+
 impl CustomOp3 for ConvTranspose2dOp {
     fn name(&self) -> &'static str {
         NAME
@@ -130,23 +229,11 @@ impl CustomOp3 for ConvTranspose2dOp {
         let x = f32_slice(s1, l1, NAME, "input")?;
         let w = f32_slice(s2, l2, NAME, "weight")?;
         let bias = f32_slice(s3, l3, NAME, "bias")?;
-        let (rows, n) = (d.g.rows(), d.g.cols());
-        let per_in = d.ci * n;
-        let per_out = d.g.input_len();
-        let plane = d.g.h * d.g.w;
+        let sample = d.sample(self.relu);
+        let (per_in, per_out) = (sample.in_len(), sample.out_len());
         let (y, _) = par_zeroed(d.b, per_out, 0, |range, part| {
             for (y_b, i) in part.chunks_exact_mut(per_out).zip(range) {
-                let x_b = &x[i * per_in..(i + 1) * per_in];
-                with_scratch([rows * n], |[col]| {
-                    // col [Co k k, H W] = W^T [Co k k, Ci] * x_b [Ci, H W]
-                    let (wt, x_b) = (Mat::cols(w, rows, d.ci), Mat::rows(x_b, d.ci, n));
-                    matmul(col, wt, x_b, false);
-                    fill_bias(y_b, bias, plane);
-                    d.g.col2im(col, y_b);
-                });
-                if self.relu {
-                    relu_in_place(y_b);
-                }
+                sample.forward(&x[i * per_in..(i + 1) * per_in], w, bias, y_b);
             }
         });
         Ok((CpuStorage::F32(y), Shape::from((d.b, d.g.c, d.g.h, d.g.w))))
@@ -210,36 +297,24 @@ impl CustomOp3 for ConvTranspose2dBackward {
         let x = f32_slice(s1, l1, NAME, "input")?;
         let y = f32_slice(s2, l2, NAME, "output")?;
         let gy = f32_slice(s3, l3, NAME, "gradient")?;
-        let (rows, n) = (d.g.rows(), d.g.cols());
-        let (per_in, per_out) = (d.ci * n, d.g.input_len());
-        let plane = d.g.h * d.g.w;
+        let sample = d.sample(self.op.relu);
+        let (rows, per_in, per_out) = (d.g.rows(), sample.in_len(), sample.out_len());
         let dx_len = if self.need_dx { d.b * per_in } else { 0 };
-        let dw_len = d.ci * rows;
-        let relu = self.op.relu;
+        let dw_len = sample.weight_len();
         let dx_per = if self.need_dx { per_in } else { 0 };
         let (mut out, partials) = par_zeroed(d.b, dx_per, dw_len + co, |range, dx_chunk| {
             let mut acc = vec![0.0f32; dw_len + co];
             let (dw, db) = acc.split_at_mut(dw_len);
             // dW^T [Co k k, Ci], transposed into dW once per range.
             let mut dwt = vec![0.0f32; dw_len];
-            with_scratch([per_out, rows * n], |[g, dcol]| {
-                for (j, i) in range.enumerate() {
-                    let x_b = &x[i * per_in..(i + 1) * per_in];
-                    let o = i * per_out..(i + 1) * per_out;
-                    relu_grad_and_bias(&gy[o.clone()], &y[o], relu, plane, g, db);
-                    d.g.im2col(g, dcol);
-                    // dW^T [Co k k, Ci] += dcol [Co k k, H W] * x_b^T [H W, Ci]:
-                    // transposed so that `gemm` repacks x_b, not dcol (8x larger).
-                    let (dcolm, xt) = (Mat::rows(dcol, rows, n), Mat::cols(x_b, n, d.ci));
-                    matmul(&mut dwt, dcolm, xt, true);
-                    if self.need_dx {
-                        // dx_b [Ci, H W] = W [Ci, Co k k] * dcol [Co k k, H W]
-                        let dx_b = &mut dx_chunk[j * per_in..(j + 1) * per_in];
-                        let (wm, dcolm) = (Mat::rows(&w, d.ci, rows), Mat::rows(dcol, rows, n));
-                        matmul(dx_b, wm, dcolm, false);
-                    }
-                }
-            });
+            for (j, i) in range.enumerate() {
+                let o = i * per_out..(i + 1) * per_out;
+                let dx_b = self
+                    .need_dx
+                    .then(|| &mut dx_chunk[j * per_in..(j + 1) * per_in]);
+                let x_b = &x[i * per_in..(i + 1) * per_in];
+                sample.backward(x_b, &y[o.clone()], &gy[o], &w, &mut dwt, db, dx_b);
+            }
             transpose_add(&dwt, rows, d.ci, dw);
             acc
         });

@@ -31,6 +31,20 @@ pub fn tensor_f32(t: &Tensor, op: &str, what: &str) -> Result<Vec<f32>> {
     }
 }
 
+/// Runs `f` on the f32 elements of contiguous CPU tensors, borrowed from
+/// their storages (read-locked meanwhile, so `f` must not write to them).
+pub fn with_f32_slices<R>(ts: &[&Tensor], op: &str, f: impl FnOnce(&[&[f32]]) -> R) -> Result<R> {
+    let guards: Vec<_> = ts.iter().map(|t| t.storage_and_layout()).collect();
+    let mut slices = Vec::with_capacity(ts.len());
+    for (i, (storage, layout)) in guards.iter().enumerate() {
+        match &**storage {
+            Storage::Cpu(s) => slices.push(f32_slice(s, layout, op, &format!("tensor {i}"))?),
+            _ => bail!("{op}: tensor {i} must be on the CPU"),
+        }
+    }
+    Ok(f(&slices))
+}
+
 thread_local! {
     /// A stack of growable buffers per thread, reused across calls (rayon's
     /// workers live as long as the process, so after the first step nothing
@@ -261,7 +275,7 @@ pub fn flush(v: f32) -> f32 {
 
 /// `|v| < f32::MIN_POSITIVE` (false for NaN, so NaNs pass through).
 #[inline(always)]
-fn is_subnormal_or_zero(v: f32) -> bool {
+pub fn is_subnormal_or_zero(v: f32) -> bool {
     v.abs() < f32::MIN_POSITIVE
 }
 

@@ -143,77 +143,95 @@ fn block_max_sum(z: &[f32], c: usize, n: usize, p0: usize, m: &mut [f32], s: &mu
     }
 }
 
+/// Weighted NLL sum over the samples `range`; with `grad` (that range's part
+/// of `dz`, `[len, C, n]`) also `dz = scale w[t] (softmax - onehot)`.
+fn ce_kernel(
+    ce: &PixelCrossEntropy,
+    z: &[f32],
+    (c, n): (usize, usize),
+    range: std::ops::Range<usize>,
+    mut grad: Option<&mut [f32]>,
+    scale: f32,
+) -> f64 {
+    let per = c * n;
+    let weights = ce.weights.as_deref();
+    let mut total = 0f64;
+    for (j, i) in range.enumerate() {
+        let zb = &z[i * per..(i + 1) * per];
+        let tb = &ce.targets[i * n..(i + 1) * n];
+        let db = grad.as_deref_mut().map(|g| &mut g[j * per..(j + 1) * per]);
+        total += ce_sample(zb, tb, weights, c, db, scale);
+    }
+    total
+}
+
 avx512_fn! {
-    /// Weighted NLL sum over the samples `range`; with `grad` (that range's
-    /// part of `dz`, `[len, C, n]`) also `dz = scale w[t] (softmax - onehot)`
-    /// in the same pass, each `exp` taken once.
-    fn ce_kernel(
-        ce: &PixelCrossEntropy,
-        z: &[f32],
-        dims: (usize, usize),
-        range: std::ops::Range<usize>,
-        grad: Option<&mut [f32]>,
+    /// Weighted NLL sum of one sample's pixels: `zb` its `[C, n]` logits, `tb`
+    /// its `n` class ids, `weights` the class weights (or all 1). With `db`
+    /// (`[C, n]`) also `db = scale w[t] (softmax - onehot)` in the same pass,
+    /// each `exp` taken once.
+    pub fn ce_sample(
+        zb: &[f32],
+        tb: &[u32],
+        weights: Option<&[f32]>,
+        c: usize,
+        db: Option<&mut [f32]>,
         scale: f32,
     ) -> f64 {
-        let (c, n) = dims;
-        let mut grad = grad;
-        let per = c * n;
+        let n = tb.len();
+        let weight = |t: u32| weights.map_or(1.0, |w| w[t as usize]);
+        let mut db = db;
         let mut total = 0f64;
         let (mut m, mut sm, mut coef) = ([0f32; BLOCK], [0f32; BLOCK], [0f32; BLOCK]);
-        for (j, i) in range.enumerate() {
-            let zb = &z[i * per..(i + 1) * per];
-            let tb = &ce.targets[i * n..(i + 1) * n];
-            let mut db = grad.as_deref_mut().map(|g| &mut g[j * per..(j + 1) * per]);
-            for p0 in (0..n).step_by(BLOCK) {
-                let len = BLOCK.min(n - p0);
-                let (m, sm, coef) = (&mut m[..len], &mut sm[..len], &mut coef[..len]);
-                let tq = &tb[p0..p0 + len];
-                match db.as_deref_mut() {
-                    None => block_max_sum(zb, c, n, p0, m, sm),
-                    Some(db) => {
-                        // exp(z - m) straight into dz, summed on the way.
-                        m.copy_from_slice(&zb[p0..p0 + len]);
-                        for k in 1..c {
-                            for (mv, &v) in m.iter_mut().zip(&zb[k * n + p0..k * n + p0 + len]) {
-                                *mv = mv.max(v);
-                            }
+        for p0 in (0..n).step_by(BLOCK) {
+            let len = BLOCK.min(n - p0);
+            let (m, sm, coef) = (&mut m[..len], &mut sm[..len], &mut coef[..len]);
+            let tq = &tb[p0..p0 + len];
+            match db.as_deref_mut() {
+                None => block_max_sum(zb, c, n, p0, m, sm),
+                Some(db) => {
+                    // exp(z - m) straight into dz, summed on the way.
+                    m.copy_from_slice(&zb[p0..p0 + len]);
+                    for k in 1..c {
+                        for (mv, &v) in m.iter_mut().zip(&zb[k * n + p0..k * n + p0 + len]) {
+                            *mv = mv.max(v);
                         }
-                        sm.fill(0.0);
-                        for k in 0..c {
-                            let r = k * n + p0..k * n + p0 + len;
-                            let (row, out) = (&zb[r.clone()], &mut db[r]);
-                            for (((o, &v), &mv), sv) in
-                                out.iter_mut().zip(row).zip(m.iter()).zip(sm.iter_mut())
-                            {
-                                *o = exp_nonpositive(v - mv);
-                                *sv += *o;
-                            }
+                    }
+                    sm.fill(0.0);
+                    for k in 0..c {
+                        let r = k * n + p0..k * n + p0 + len;
+                        let (row, out) = (&zb[r.clone()], &mut db[r]);
+                        for (((o, &v), &mv), sv) in
+                            out.iter_mut().zip(row).zip(m.iter()).zip(sm.iter_mut())
+                        {
+                            *o = exp_nonpositive(v - mv);
+                            *sv += *o;
                         }
                     }
                 }
-                let mut acc = 0f32;
-                for (q, ((&mv, &sv), &t)) in m.iter().zip(sm.iter()).zip(tq).enumerate() {
-                    let nll = mv + sv.ln() - zb[t as usize * n + p0 + q];
-                    acc += ce.weight(t) * nll;
+            }
+            let mut acc = 0f32;
+            for (q, ((&mv, &sv), &t)) in m.iter().zip(sm.iter()).zip(tq).enumerate() {
+                let nll = mv + sv.ln() - zb[t as usize * n + p0 + q];
+                acc += weight(t) * nll;
+            }
+            total += acc as f64;
+            let Some(db) = db.as_deref_mut() else {
+                continue;
+            };
+            // softmax * scale * w[t] = exp(z - m) * coef
+            for ((cv, &sv), &t) in coef.iter_mut().zip(sm.iter()).zip(tq) {
+                *cv = scale * weight(t) / sv;
+            }
+            for k in 0..c {
+                let out = &mut db[k * n + p0..k * n + p0 + len];
+                for (o, &cv) in out.iter_mut().zip(coef.iter()) {
+                    *o *= cv;
                 }
-                total += acc as f64;
-                let Some(db) = db.as_deref_mut() else {
-                    continue;
-                };
-                // softmax * scale * w[t] = exp(z - m) * coef
-                for ((cv, &sv), &t) in coef.iter_mut().zip(sm.iter()).zip(tq) {
-                    *cv = scale * ce.weight(t) / sv;
-                }
-                for k in 0..c {
-                    let out = &mut db[k * n + p0..k * n + p0 + len];
-                    for (o, &cv) in out.iter_mut().zip(coef.iter()) {
-                        *o *= cv;
-                    }
-                }
-                // - scale * w[t] at the target class
-                for (q, &t) in tq.iter().enumerate() {
-                    db[t as usize * n + p0 + q] -= scale * ce.weight(t);
-                }
+            }
+            // - scale * w[t] at the target class
+            for (q, &t) in tq.iter().enumerate() {
+                db[t as usize * n + p0 + q] -= scale * weight(t);
             }
         }
         total

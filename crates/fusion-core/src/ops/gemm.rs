@@ -48,6 +48,23 @@ impl<'a> Mat<'a> {
     }
 }
 
+impl<'a> Mat<'a> {
+    /// Rows `r` of this matrix (a view of the same buffer).
+    pub fn row_range(self, r: std::ops::Range<usize>) -> Self {
+        assert!(
+            r.start <= r.end && r.end <= self.m,
+            "gemm: rows {r:?} of {}",
+            self.m
+        );
+        let at = if r.is_empty() { 0 } else { r.start * self.rs };
+        Self {
+            data: &self.data[at..],
+            m: r.len(),
+            ..self
+        }
+    }
+}
+
 /// `dst (m x n, row-major) = [dst +] lhs (m x k) * rhs (k x n)`.
 ///
 /// `accumulate` adds to `dst`'s values; otherwise they are overwritten (and may
@@ -94,6 +111,28 @@ pub fn matmul(dst: &mut [f32], lhs: Mat<'_>, rhs: Mat<'_>, accumulate: bool) {
             gemm::Parallelism::None,
         )
     }
+}
+
+/// As [`matmul`], with the rows of `dst` split over the pool's threads: for
+/// products that pay for waking them (the seg step's dense layers, about
+/// 17M multiply-adds each at batch 32), unlike the convolutions' per-sample
+/// products, which the callers split by sample instead.
+pub fn par_matmul(dst: &mut [f32], lhs: Mat<'_>, rhs: Mat<'_>, accumulate: bool) {
+    use rayon::prelude::*;
+    let (m, n) = (lhs.m, rhs.n);
+    assert!(dst.len() >= m * n, "gemm: dst {} < {m}x{n}", dst.len());
+    let ranges = super::cpu::batch_ranges(m);
+    let mut parts = Vec::with_capacity(ranges.len());
+    let mut rest = &mut dst[..m * n];
+    for r in &ranges {
+        let (head, tail) = std::mem::take(&mut rest).split_at_mut(r.len() * n);
+        parts.push(head);
+        rest = tail;
+    }
+    ranges
+        .into_par_iter()
+        .zip(parts)
+        .for_each(|(r, part)| matmul(part, lhs.row_range(r), rhs, accumulate));
 }
 
 #[cfg(test)]
@@ -148,6 +187,31 @@ mod tests {
                     assert!((got[i] - want[i]).abs() < 1e-4, "{m}x{k}x{n} [{i}]");
                     assert!((acc[i] - want[i] - 1.0).abs() < 1e-4, "{m}x{k}x{n} [{i}]");
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn split_rows_give_the_whole_product() {
+        let mut rng = fusion_sim::Rng::new(2);
+        let (m, k, n) = (37, 19, 11);
+        let a: Vec<f32> = (0..m * k).map(|_| rng.normal() as f32).collect();
+        let b: Vec<f32> = (0..k * n).map(|_| rng.normal() as f32).collect();
+        let at = transpose(&a, m, k);
+        let want = naive(&a, &b, m, k, n);
+        for lhs in [Mat::rows(&a, m, k), Mat::cols(&at, m, k)] {
+            let mut got = vec![f32::NAN; m * n];
+            par_matmul(&mut got, lhs, Mat::rows(&b, k, n), false);
+            for i in 0..m * n {
+                assert!((got[i] - want[i]).abs() < 1e-4, "[{i}]");
+            }
+            let mut part = vec![0.0; 5 * n];
+            matmul(&mut part, lhs.row_range(30..35), Mat::rows(&b, k, n), false);
+            for i in 0..5 * n {
+                assert!(
+                    (part[i] - want[30 * n + i]).abs() < 1e-4,
+                    "rows 30..35 [{i}]"
+                );
             }
         }
     }

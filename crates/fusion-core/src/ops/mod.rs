@@ -18,6 +18,7 @@ pub mod cross_entropy;
 pub mod gemm;
 pub mod im2col;
 pub mod maxpool;
+pub mod seg_step;
 mod simd;
 
 pub use conv2d::{conv2d, conv2d_stock, Conv2dOp};

@@ -17,7 +17,7 @@ use crate::config::depth::DepthTrainConfig;
 use crate::data::{cache::CachePolicy, Dataset};
 use crate::error::{Error, Result};
 use crate::models::{init_pytorch_default, recycle_dead_filters, DepthNet};
-use crate::train::epoch::{self, write_json, STREAM_INIT};
+use crate::train::epoch::{self, write_json, BatchLoss, STREAM_INIT};
 use crate::train::images::check_image_size;
 use crate::train::{huber, split_for_training, AdamW, Images, Task, Validation, Wanted};
 
@@ -80,11 +80,11 @@ struct DepthTask<'a> {
 }
 
 impl Task for DepthTask<'_> {
-    fn batch_loss(&mut self, batch: &[usize], _rng: &mut Rng) -> Result<Tensor> {
+    fn batch_loss(&mut self, batch: &[usize], _rng: &mut Rng) -> Result<BatchLoss> {
         let idx: Vec<usize> = batch.iter().map(|&p| self.train[p]).collect();
         let x = self.images.depth_batch(&idx, &mut self.buf, &self.dev)?; // [B, 1, 128, 128]
         let y = self.images.steer_batch(&idx, &self.dev)?; // [B, 1]
-        Ok(huber(&self.net.forward(&x)?, &y)?)
+        Ok(huber(&self.net.forward(&x)?, &y)?.into())
     }
 
     fn end_of_epoch(&mut self, rng: &mut Rng) -> Result<Option<String>> {

@@ -29,7 +29,7 @@ use crate::config::fusion::FusionTrainConfig;
 use crate::data::{cache::CachePolicy, Dataset};
 use crate::error::{Error, Result};
 use crate::models::{fusion, init_pytorch_default, DepthNet, FusionHead, SegNet};
-use crate::train::epoch::{self, write_json, STREAM_INIT};
+use crate::train::epoch::{self, write_json, BatchLoss, STREAM_INIT};
 use crate::train::frozen::{load_prefixed, FrozenFile};
 use crate::train::images::check_image_size;
 use crate::train::{
@@ -153,7 +153,7 @@ impl FusionTask<'_> {
 }
 
 impl Task for FusionTask<'_> {
-    fn batch_loss(&mut self, batch: &[usize], rng: &mut Rng) -> Result<Tensor> {
+    fn batch_loss(&mut self, batch: &[usize], rng: &mut Rng) -> Result<BatchLoss> {
         let n = self.train.len();
         let mut pairs = Vec::with_capacity(batch.len());
         let mut targets = Vec::with_capacity(batch.len());
@@ -168,7 +168,7 @@ impl Task for FusionTask<'_> {
             });
             targets.push(i);
         }
-        Ok(self.loss(&pairs, &targets)?.0)
+        Ok(self.loss(&pairs, &targets)?.0.into())
     }
 
     fn validate(&mut self) -> Result<Validation> {

@@ -15,7 +15,7 @@ use crate::config::seg::SegTrainConfig;
 use crate::data::{cache::CachePolicy, Dataset, LabelRemap};
 use crate::error::{Error, Result};
 use crate::models::{init_pytorch_default, SegNet};
-use crate::train::epoch::{self, write_json, STREAM_INIT};
+use crate::train::epoch::{self, write_json, BatchLoss, STREAM_INIT};
 use crate::train::images::check_image_size;
 use crate::train::{
     pixel_cross_entropy_with, split_for_training, AdamW, Images, Task, Validation, Wanted,
@@ -71,17 +71,22 @@ struct SegTask<'a> {
 }
 
 impl Task for SegTask<'_> {
-    fn batch_loss(&mut self, batch: &[usize], _rng: &mut Rng) -> Result<Tensor> {
+    fn batch_loss(&mut self, batch: &[usize], _rng: &mut Rng) -> Result<BatchLoss> {
         let idx: Vec<usize> = batch.iter().map(|&p| self.train[p]).collect();
         let x = self.images.rgb_batch(&idx, &mut self.fbuf, &self.dev)?; // [B, 3, 128, 128]
         let y = self.images.label_batch(&idx, &mut self.lbuf, &self.dev)?; // [B, 128, 128]
+                                                                           // One fused kernel on the CPU (same loss and gradients as the graph below).
+        if let Some((loss, grads)) = self
+            .net
+            .fused_loss_and_grads(&x, &y, self.weights.as_ref())?
+        {
+            return Ok(BatchLoss::Computed { loss, grads });
+        }
         let logits = self.net.forward(&x)?; // [B, C, 128, 128]
-        Ok(pixel_cross_entropy_with(
-            &logits,
-            &y,
-            self.weights.as_ref(),
-            self.net.kernels(),
-        )?)
+        Ok(
+            pixel_cross_entropy_with(&logits, &y, self.weights.as_ref(), self.net.kernels())?
+                .into(),
+        )
     }
 
     fn validate(&mut self) -> Result<Validation> {

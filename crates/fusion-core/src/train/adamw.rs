@@ -18,12 +18,56 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
 use candle_core::backprop::GradStore;
-use candle_core::{Device, Tensor, Var};
+use candle_core::{Device, Tensor, TensorId, Var};
 use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
 
 use super::error::{Result, TrainError};
 use super::io;
+
+/// Where [`AdamW::step`] finds each variable's gradient: candle's
+/// `GradStore` (from `loss.backward()`), or a [`GradientMap`] filled by a
+/// kernel that computes its gradients itself ([`crate::ops::seg_step`]).
+pub trait Gradients {
+    /// The gradient of the variable `var`, if it has one.
+    fn of(&self, var: &Tensor) -> Option<&Tensor>;
+}
+
+impl Gradients for GradStore {
+    fn of(&self, var: &Tensor) -> Option<&Tensor> {
+        self.get(var)
+    }
+}
+
+/// Gradients keyed by their variable, built without an autograd graph.
+#[derive(Debug, Clone, Default)]
+pub struct GradientMap(HashMap<TensorId, Tensor>);
+
+impl GradientMap {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Sets the gradient of `var`.
+    pub fn insert(&mut self, var: &Tensor, grad: Tensor) {
+        self.0.insert(var.id(), grad);
+    }
+
+    /// Number of variables with a gradient.
+    pub fn len(&self) -> usize {
+        self.0.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+}
+
+impl Gradients for GradientMap {
+    fn of(&self, var: &Tensor) -> Option<&Tensor> {
+        self.0.get(&var.id())
+    }
+}
 
 /// Optimiser settings (TOML `[optimiser]`); defaults are PyTorch's AdamW.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -286,7 +330,7 @@ impl AdamW {
 
     /// One update from `grads`; variables without a gradient are left alone
     /// (their moments too), as in candle-nn.
-    pub fn step(&mut self, grads: &GradStore) -> Result<()> {
+    pub fn step(&mut self, grads: &(impl Gradients + ?Sized)) -> Result<()> {
         self.step += 1;
         let AdamWConfig {
             lr,
@@ -311,7 +355,7 @@ impl AdamW {
             lr: lr as f32,
         };
         for s in &self.slots {
-            let Some(g) = grads.get(s.var.as_tensor()) else {
+            let Some(g) = grads.of(s.var.as_tensor()) else {
                 continue;
             };
             if in_place(&[s.var.as_tensor(), s.m.as_tensor(), s.v.as_tensor(), g]) {

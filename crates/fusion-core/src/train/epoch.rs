@@ -31,7 +31,7 @@ use candle_nn::VarMap;
 use fusion_sim::Rng;
 use serde::{Deserialize, Serialize};
 
-use super::adamw::AdamW;
+use super::adamw::{AdamW, GradientMap};
 use super::checkpoint::{save_checkpoint, save_weights, Checkpoint, TrainingState};
 use super::io::write_bytes_atomic;
 use super::progress::Progress;
@@ -120,11 +120,26 @@ pub struct Validation {
     pub log: String,
 }
 
+/// One training batch's loss, as the loop gets it from a [`Task`].
+pub enum BatchLoss {
+    /// A scalar tensor with its autograd graph: the loop runs its backward.
+    Graph(Tensor),
+    /// The loss and the gradients, computed together by a fused kernel
+    /// (the seg net's step, [`crate::ops::seg_step`]).
+    Computed { loss: f32, grads: GradientMap },
+}
+
+impl From<Tensor> for BatchLoss {
+    fn from(loss: Tensor) -> Self {
+        Self::Graph(loss)
+    }
+}
+
 /// A stage's side of the loop.
 pub trait Task {
-    /// The scalar loss of one training batch. `batch` holds positions into the
+    /// The loss of one training batch. `batch` holds positions into the
     /// stage's training list; `rng` is the training generator.
-    fn batch_loss(&mut self, batch: &[usize], rng: &mut Rng) -> Result<Tensor>;
+    fn batch_loss(&mut self, batch: &[usize], rng: &mut Rng) -> Result<BatchLoss>;
     /// Validation of the current weights (no random draws).
     fn validate(&mut self) -> Result<Validation>;
     /// Called after each epoch's last step, before validation; may change
@@ -243,9 +258,16 @@ pub fn run(spec: LoopSpec<'_>, task: &mut dyn Task) -> Result<LoopOutcome> {
         let batch_bar = bars.batches(epoch, n_batches);
         let (mut loss_sum, mut seen) = (0f64, 0usize);
         for batch in order.chunks(cfg.batch_size) {
-            let loss = task.batch_loss(batch, &mut rng)?;
-            opt.backward_step(&loss)?;
-            let l = f64::from(loss.to_scalar::<f32>()?);
+            let l = match task.batch_loss(batch, &mut rng)? {
+                BatchLoss::Graph(loss) => {
+                    opt.backward_step(&loss)?;
+                    f64::from(loss.to_scalar::<f32>()?)
+                }
+                BatchLoss::Computed { loss, grads } => {
+                    opt.step(&grads)?;
+                    f64::from(loss)
+                }
+            };
             if !l.is_finite() {
                 return Err(Error::Compute(format!(
                     "{stage} epoch {epoch}: training loss is {l}; lower optimiser.lr?"

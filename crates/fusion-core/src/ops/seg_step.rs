@@ -1,0 +1,415 @@
+//! The segmentation net's whole training step (forward, per-pixel
+//! cross-entropy, backward) as one CPU kernel over plain slices, with no
+//! autograd graph.
+//!
+//! Why: through candle's graph the step runs layer by layer, and every layer
+//! is a barrier (both threads wait for the slower one, then for the serial
+//! graph work between ops), every node's gradient is a fresh zeroed tensor
+//! that candle adds into, and each activation makes a round trip through
+//! memory between ops. Here each thread takes its share of the batch through
+//! the whole encoder, and later through the whole decoder, loss and decoder
+//! backward, one sample at a time, so a sample's activations stay in cache
+//! and the threads meet only around the two dense layers.
+//!
+//! Phases, for a batch of `B` samples (`T` = the pool's threads):
+//!
+//! 1. per sample (in parallel): encoder convs, activations kept for step 5;
+//! 2. the dense layers for the whole batch (`z = f W_e^T + b_e`,
+//!    `h = relu(z W_d^T + b_d)`, two GEMMs);
+//! 3. per sample (in parallel): decoder, cross-entropy and its gradient,
+//!    decoder backward down to `dL/dh` (the decoder's activations never
+//!    leave the thread's scratch);
+//! 4. the dense layers' backward for the whole batch;
+//! 5. per sample (in parallel): encoder backward (no input gradient for the
+//!    first layer: it is fed with data);
+//! 6. per-thread weight-gradient partials added in range order, so that a
+//!    run is deterministic for a given thread count.
+//!
+//! The per-sample kernels are the ones the conv ops run
+//! ([`ConvSample`], [`ConvTransposeSample`], [`ce_sample`]), so the step
+//! computes what the graph of those ops computes, up to the order of float
+//! additions (tests/ops.rs compares the two).
+
+use super::conv2d::ConvSample;
+use super::conv_transpose2d::ConvTransposeSample;
+use super::cpu::{
+    is_subnormal_or_zero, par_ranges, par_zeroed, relu_in_place, transpose_add, with_scratch,
+};
+use super::cross_entropy::ce_sample;
+use super::gemm::{par_matmul, Mat};
+
+/// One layer's shape and its parameters, borrowed.
+#[derive(Debug, Clone, Copy)]
+pub struct Layer<'a, S> {
+    pub shape: S,
+    pub weight: &'a [f32],
+    pub bias: &'a [f32],
+}
+
+/// A dense layer `y = x W^T + b`, `W [out, in]` (PyTorch's `nn.Linear`).
+#[derive(Debug, Clone, Copy)]
+pub struct Dense<'a> {
+    pub inputs: usize,
+    pub outputs: usize,
+    pub weight: &'a [f32],
+    pub bias: &'a [f32],
+}
+
+/// The net: encoder convs (ReLU), `enc_fc` (no activation: the embedding),
+/// `dec_fc` (ReLU), transposed convs (ReLU but the last: the logits).
+#[derive(Debug, Clone)]
+pub struct SegLayers<'a> {
+    pub convs: Vec<Layer<'a, ConvSample>>,
+    pub enc_fc: Dense<'a>,
+    pub dec_fc: Dense<'a>,
+    pub deconvs: Vec<Layer<'a, ConvTransposeSample>>,
+}
+
+/// `(dW, db)` of every layer, in the order of [`SegLayers`]' fields.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SegGrads {
+    pub convs: Vec<(Vec<f32>, Vec<f32>)>,
+    pub enc_fc: (Vec<f32>, Vec<f32>),
+    pub dec_fc: (Vec<f32>, Vec<f32>),
+    pub deconvs: Vec<(Vec<f32>, Vec<f32>)>,
+}
+
+/// What was wrong with a step's arguments.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ShapeError(pub String);
+
+impl std::fmt::Display for ShapeError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "seg step: {}", self.0)
+    }
+}
+
+impl std::error::Error for ShapeError {}
+
+/// Per-thread gradient partials of a list of layers: `(dW^T, db)` each,
+/// `dW^T` as the per-sample kernels accumulate it.
+type Partials = Vec<(Vec<f32>, Vec<f32>)>;
+
+impl SegLayers<'_> {
+    /// Checks that the layers chain (each output is the next input) and the
+    /// parameter lengths; returns `(image elements, classes, pixels)`.
+    fn check(&self) -> Result<(usize, usize, usize), ShapeError> {
+        let err = |m: String| Err(ShapeError(m));
+        let (Some(first), Some(last_conv)) = (self.convs.first(), self.convs.last()) else {
+            return err("no encoder convs".into());
+        };
+        let Some(last) = self.deconvs.last() else {
+            return err("no decoder transposed convs".into());
+        };
+        for (i, l) in self.convs.iter().enumerate() {
+            if l.weight.len() != l.shape.weight_len() || l.bias.len() != l.shape.co {
+                return err(format!("conv{}: parameter lengths", i + 1));
+            }
+            if let Some(next) = self.convs.get(i + 1) {
+                if next.shape.in_len() != l.shape.out_len() {
+                    return err(format!("conv{} output does not feed conv{}", i + 1, i + 2));
+                }
+            }
+            if !l.shape.relu {
+                return err(format!("conv{} must have its ReLU", i + 1));
+            }
+        }
+        for (i, l) in self.deconvs.iter().enumerate() {
+            if l.weight.len() != l.shape.weight_len() || l.bias.len() != l.shape.g.c {
+                return err(format!("deconv{}: parameter lengths", i + 1));
+            }
+            if let Some(next) = self.deconvs.get(i + 1) {
+                if next.shape.in_len() != l.shape.out_len() {
+                    return err(format!(
+                        "deconv{} output does not feed deconv{}",
+                        i + 1,
+                        i + 2
+                    ));
+                }
+            }
+            let is_last = i + 1 == self.deconvs.len();
+            if l.shape.relu == is_last {
+                return err(format!("deconv{}: ReLU on all but the last", i + 1));
+            }
+        }
+        for (name, d) in [("enc_fc", &self.enc_fc), ("dec_fc", &self.dec_fc)] {
+            if d.weight.len() != d.inputs * d.outputs || d.bias.len() != d.outputs {
+                return err(format!("{name}: parameter lengths"));
+            }
+        }
+        if self.enc_fc.inputs != last_conv.shape.out_len()
+            || self.dec_fc.inputs != self.enc_fc.outputs
+            || self.dec_fc.outputs != self.deconvs[0].shape.in_len()
+        {
+            return err("dense layers do not fit the convs".into());
+        }
+        let pixels = last.shape.g.h * last.shape.g.w;
+        Ok((first.shape.in_len(), last.shape.g.c, pixels))
+    }
+}
+
+/// Loss and gradients of one batch: `x` `[B, C_in, H, W]` images, `targets`
+/// `[B, H, W]` class ids (each `< C`), `class_weights` `C` values or none.
+/// The loss is PyTorch's `F.cross_entropy(logits, targets, weight=w)`: the
+/// weighted mean over every pixel of the batch.
+pub fn seg_loss_and_grads(
+    net: &SegLayers<'_>,
+    x: &[f32],
+    targets: &[u32],
+    class_weights: Option<&[f32]>,
+) -> Result<(f64, SegGrads), ShapeError> {
+    let (per_image, classes, pixels) = net.check()?;
+    if per_image == 0 || !x.len().is_multiple_of(per_image) || x.is_empty() {
+        return Err(ShapeError(format!(
+            "{} input values are not a whole number of {per_image}-value images",
+            x.len()
+        )));
+    }
+    let b = x.len() / per_image;
+    if targets.len() != b * pixels {
+        return Err(ShapeError(format!(
+            "{} targets for {b} images of {pixels} pixels",
+            targets.len()
+        )));
+    }
+    if let Some(&t) = targets.iter().max() {
+        if t as usize >= classes {
+            return Err(ShapeError(format!("class id {t} for {classes} classes")));
+        }
+    }
+    if class_weights.is_some_and(|w| w.len() != classes) {
+        return Err(ShapeError(format!("class weights for {classes} classes")));
+    }
+    let weight_sum: f64 = match class_weights {
+        None => targets.len() as f64,
+        Some(w) => targets.iter().map(|&t| f64::from(w[t as usize])).sum(),
+    };
+    let scale = (1.0 / weight_sum) as f32;
+
+    let (convs, deconvs) = (&net.convs, &net.deconvs);
+    let (enc_fc, dec_fc) = (&net.enc_fc, &net.dec_fc);
+    let (flat, emb, hidden) = (enc_fc.inputs, enc_fc.outputs, dec_fc.outputs);
+
+    // 1. Encoder forward, sample-major: sample i's activations of every conv.
+    let enc_at = offsets(convs.iter().map(|l| l.shape.out_len()));
+    let per_enc = enc_at[convs.len()];
+    let (enc, _) = par_zeroed(b, per_enc, 0, |range, part| {
+        for (acts, i) in part.chunks_exact_mut(per_enc).zip(range) {
+            let x_i = &x[i * per_image..(i + 1) * per_image];
+            for (l, layer) in convs.iter().enumerate() {
+                let (done, rest) = acts.split_at_mut(enc_at[l]);
+                let input = if l == 0 { x_i } else { &done[enc_at[l - 1]..] };
+                let out = &mut rest[..enc_at[l + 1] - enc_at[l]];
+                layer.shape.forward(input, layer.weight, layer.bias, out);
+            }
+        }
+    });
+
+    // 2. Dense layers over the batch: f [B, flat] -> z [B, emb] -> h [B, hidden].
+    let last_enc = enc_at[convs.len() - 1]..per_enc;
+    let mut f = Vec::with_capacity(b * flat);
+    for acts in enc.chunks_exact(per_enc) {
+        f.extend_from_slice(&acts[last_enc.clone()]);
+    }
+    let z = dense_forward(enc_fc, &f, b);
+    let mut h = dense_forward(dec_fc, &z, b);
+    relu_in_place(&mut h);
+
+    // 3. Decoder, loss and decoder backward per sample, down to dL/dh.
+    let dec_at = offsets(deconvs.iter().map(|l| l.shape.out_len()));
+    let n_dec = deconvs.len();
+    let per_dec = dec_at[n_dec];
+    let widest = deconvs.iter().map(|l| l.shape.out_len()).max().unwrap_or(0);
+    let (mut dh, decoded) = par_zeroed(b, hidden, 0, |range, part| {
+        let mut partial =
+            zero_partials(deconvs.iter().map(|l| (l.shape.weight_len(), l.shape.g.c)));
+        let mut nll = 0f64;
+        with_scratch([per_dec, widest, widest], |[acts, ga, gb]| {
+            for (dh_i, i) in part.chunks_exact_mut(hidden).zip(range) {
+                let h_i = &h[i * hidden..(i + 1) * hidden];
+                for (l, layer) in deconvs.iter().enumerate() {
+                    let (done, rest) = acts.split_at_mut(dec_at[l]);
+                    let input = if l == 0 { h_i } else { &done[dec_at[l - 1]..] };
+                    let out = &mut rest[..dec_at[l + 1] - dec_at[l]];
+                    layer.shape.forward(input, layer.weight, layer.bias, out);
+                }
+                let logits = &acts[dec_at[n_dec - 1]..per_dec];
+                let t_i = &targets[i * pixels..(i + 1) * pixels];
+                let (mut gy, mut gx) = (&mut ga[..], &mut gb[..]);
+                let dlogits = Some(&mut gy[..logits.len()]);
+                nll += ce_sample(logits, t_i, class_weights, classes, dlogits, scale);
+                for (l, layer) in deconvs.iter().enumerate().rev() {
+                    let y = &acts[dec_at[l]..dec_at[l + 1]];
+                    let input = if l == 0 {
+                        h_i
+                    } else {
+                        &acts[dec_at[l - 1]..dec_at[l]]
+                    };
+                    let dx = if l == 0 {
+                        &mut dh_i[..]
+                    } else {
+                        &mut gx[..input.len()]
+                    };
+                    let (dwt, db) = &mut partial[l];
+                    layer
+                        .shape
+                        .backward(input, y, &gy[..y.len()], layer.weight, dwt, db, Some(dx));
+                    std::mem::swap(&mut gy, &mut gx);
+                }
+            }
+        });
+        (nll, partial)
+    });
+
+    // 4. Dense layers' backward over the batch.
+    let db_d = relu_grad_columns(&mut dh, &h, hidden); // dh is now dL/d(pre-ReLU h)
+    let mut dw_d = vec![0f32; hidden * emb];
+    // dW_d [hidden, emb] = gh^T [hidden, B] * z [B, emb]
+    let (gh_t, z_m) = (Mat::cols(&dh, hidden, b), Mat::rows(&z, b, emb));
+    par_matmul(&mut dw_d, gh_t, z_m, false);
+    let mut dz = vec![0f32; b * emb];
+    // dz [B, emb] = gh [B, hidden] * W_d [hidden, emb]
+    let (gh, w_d) = (
+        Mat::rows(&dh, b, hidden),
+        Mat::rows(dec_fc.weight, hidden, emb),
+    );
+    par_matmul(&mut dz, gh, w_d, false);
+    let db_e = column_sums(&dz, emb);
+    let mut dw_e = vec![0f32; emb * flat];
+    // dW_e [emb, flat] = dz^T [emb, B] * f [B, flat]
+    let (dz_t, f_m) = (Mat::cols(&dz, emb, b), Mat::rows(&f, b, flat));
+    par_matmul(&mut dw_e, dz_t, f_m, false);
+    let mut df = vec![0f32; b * flat];
+    // df [B, flat] = dz [B, emb] * W_e [emb, flat]
+    let (dz_m, w_e) = (Mat::rows(&dz, b, emb), Mat::rows(enc_fc.weight, emb, flat));
+    par_matmul(&mut df, dz_m, w_e, false);
+
+    // 5. Encoder backward per sample.
+    let widest = convs.iter().map(|l| l.shape.out_len()).max().unwrap_or(0);
+    let encoded = par_ranges(b, |range| {
+        let mut partial = zero_partials(convs.iter().map(|l| (l.shape.weight_len(), l.shape.co)));
+        with_scratch([widest, widest], |[ga, gb]| {
+            for i in range {
+                let acts = &enc[i * per_enc..(i + 1) * per_enc];
+                let x_i = &x[i * per_image..(i + 1) * per_image];
+                let (mut gy, mut gx) = (&mut ga[..], &mut gb[..]);
+                gy[..flat].copy_from_slice(&df[i * flat..(i + 1) * flat]);
+                for (l, layer) in convs.iter().enumerate().rev() {
+                    let y = &acts[enc_at[l]..enc_at[l + 1]];
+                    let input = if l == 0 {
+                        x_i
+                    } else {
+                        &acts[enc_at[l - 1]..enc_at[l]]
+                    };
+                    // The first conv is fed with data: no input gradient.
+                    let dx = (l > 0).then(|| &mut gx[..input.len()]);
+                    let (dwt, db) = &mut partial[l];
+                    layer
+                        .shape
+                        .backward(input, y, &gy[..y.len()], layer.weight, dwt, db, dx);
+                    std::mem::swap(&mut gy, &mut gx);
+                }
+            }
+        });
+        partial
+    });
+
+    // 6. Partials in range order; dW^T back to dW.
+    let mut nll = 0f64;
+    let mut dec_parts = Vec::with_capacity(decoded.len());
+    for (l, p) in decoded {
+        nll += l;
+        dec_parts.push(p);
+    }
+    let conv_grads = reduce(encoded, |l| {
+        let s = &convs[l].shape;
+        (s.g.rows(), s.co)
+    });
+    let deconv_grads = reduce(dec_parts, |l| {
+        let s = &deconvs[l].shape;
+        (s.g.rows(), s.ci)
+    });
+    Ok((
+        nll / weight_sum,
+        SegGrads {
+            convs: conv_grads,
+            enc_fc: (dw_e, db_e),
+            dec_fc: (dw_d, db_d),
+            deconvs: deconv_grads,
+        },
+    ))
+}
+
+/// `x [B, in] W^T + b` -> `[B, out]`.
+fn dense_forward(d: &Dense<'_>, x: &[f32], b: usize) -> Vec<f32> {
+    let mut y = Vec::with_capacity(b * d.outputs);
+    for _ in 0..b {
+        y.extend_from_slice(d.bias);
+    }
+    let w_t = Mat::cols(d.weight, d.inputs, d.outputs); // W^T [in, out]
+    par_matmul(&mut y, Mat::rows(x, b, d.inputs), w_t, true);
+    y
+}
+
+/// Sums over the rows of a row-major `[rows, n]` matrix.
+fn column_sums(m: &[f32], n: usize) -> Vec<f32> {
+    let mut s = vec![0f32; n];
+    for row in m.chunks_exact(n) {
+        for (a, &v) in s.iter_mut().zip(row) {
+            *a += v;
+        }
+    }
+    s
+}
+
+/// `g = g * (y > 0)` in place (subnormals flushed, as the conv kernels do),
+/// and the column sums of the result (the bias gradient).
+fn relu_grad_columns(g: &mut [f32], y: &[f32], n: usize) -> Vec<f32> {
+    for (gv, &yv) in g.iter_mut().zip(y) {
+        let keep = (yv > 0.0) & !is_subnormal_or_zero(*gv);
+        *gv = if keep { *gv } else { 0.0 };
+    }
+    column_sums(g, n)
+}
+
+/// Zeroed `(dW^T, db)` accumulators of the given `(weight, bias)` lengths.
+fn zero_partials(lens: impl Iterator<Item = (usize, usize)>) -> Partials {
+    lens.map(|(w, b)| (vec![0f32; w], vec![0f32; b])).collect()
+}
+
+/// Adds the threads' partials in order and transposes each `dW^T` (`[r, c]`
+/// from `dims(layer)`) into `dW`.
+fn reduce(parts: Vec<Partials>, dims: impl Fn(usize) -> (usize, usize)) -> Partials {
+    let mut parts = parts.into_iter();
+    let mut sum = parts.next().unwrap_or_default();
+    for p in parts {
+        for ((sw, sb), (pw, pb)) in sum.iter_mut().zip(p) {
+            add_into(sw, &pw);
+            add_into(sb, &pb);
+        }
+    }
+    sum.into_iter()
+        .enumerate()
+        .map(|(l, (dwt, db))| {
+            let (r, c) = dims(l);
+            let mut dw = vec![0f32; dwt.len()];
+            transpose_add(&dwt, r, c, &mut dw);
+            (dw, db)
+        })
+        .collect()
+}
+
+fn add_into(acc: &mut [f32], v: &[f32]) {
+    for (a, &x) in acc.iter_mut().zip(v) {
+        *a += x;
+    }
+}
+
+/// Prefix sums `[0, a, a + b, ...]` of the lengths.
+fn offsets(lens: impl Iterator<Item = usize>) -> Vec<usize> {
+    let mut v = vec![0];
+    for n in lens {
+        v.push(v.last().copied().unwrap_or(0) + n);
+    }
+    v
+}
