@@ -150,6 +150,22 @@ pub struct Report {
     pub notes: Vec<String>,
 }
 
+/// Decimals that show `v` to three significant digits (at most 6): the
+/// Huber losses span 0.01 to 1000 x 1e-3 across profiles and sensors, and a
+/// fixed two decimals printed every well-trained quick-profile cell as 0.01
+/// or 0.02, hiding which model is better.
+pub fn sig_decimals(v: f64) -> usize {
+    if v == 0.0 || !v.is_finite() {
+        return 2;
+    }
+    (2 - v.abs().log10().floor() as i64).clamp(0, 6) as usize
+}
+
+/// `v` to three significant digits (see [`sig_decimals`]).
+pub fn sig3(v: f64) -> String {
+    format!("{v:.*}", sig_decimals(v))
+}
+
 fn opt(v: Option<f64>, digits: usize) -> String {
     v.map_or("-".into(), |v| format!("{v:.digits$}"))
 }
@@ -186,7 +202,7 @@ impl Report {
                     .find(|c| &c.sensors == s && &c.weather == wt)
                 {
                     Some(c) => {
-                        let ours = format!("{:.2}", c.huber_e3);
+                        let ours = sig3(c.huber_e3);
                         let ours = if c.best { format!("**{ours}**") } else { ours };
                         let _ = write!(w, " {ours} | {} |", opt(c.paper_e3, 1));
                     }
@@ -294,7 +310,9 @@ impl Report {
             for r in &self.ablation {
                 let _ = write!(w, "| {} | {} | {} |", r.model, r.mode, r.seeds);
                 for c in &r.cells {
-                    let _ = write!(w, " {:.2} +- {:.2} |", c.mean_e3, c.std_e3);
+                    // The spread with the mean's decimals, so the two line up.
+                    let d = sig_decimals(c.mean_e3);
+                    let _ = write!(w, " {:.d$} +- {:.d$} |", c.mean_e3, c.std_e3);
                 }
                 let _ = writeln!(w);
             }
@@ -343,4 +361,25 @@ fn unique(items: impl Iterator<Item = String>) -> Vec<String> {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn losses_print_to_three_significant_digits() {
+        let cases = [
+            (0.0156, "0.0156"),
+            (0.01, "0.0100"),
+            (7.8, "7.80"),
+            (12.48, "12.5"),
+            (1372.5, "1372"),
+            (0.0, "0.00"),
+            (1e-9, "0.000000"),
+        ];
+        for (v, want) in cases {
+            assert_eq!(sig3(v), want, "{v}");
+        }
+    }
 }

@@ -28,6 +28,7 @@ use super::run_dir::{precheck, prepare, RunOptions};
 use crate::config::fusion::FusionTrainConfig;
 use crate::data::{cache::CachePolicy, Dataset};
 use crate::error::{Error, Result};
+use crate::eval::report::sig3;
 use crate::models::{fusion, init_pytorch_default, DepthNet, FusionHead, SegNet};
 use crate::train::epoch::{self, write_json, BatchLoss, STREAM_INIT};
 use crate::train::frozen::{load_prefixed, FrozenFile};
@@ -212,7 +213,7 @@ impl Task for FusionTask<'_> {
                     json!([msum[0] / mcount as f64, msum[1] / mcount as f64]),
                 );
             }
-            log.push(format!("{name} {:.2}", loss * 1e3));
+            log.push(format!("{name} {}", sig3(loss * 1e3)));
         }
         metrics.insert("huber_mixture".into(), json!(mixed));
         metrics.insert("baseline_mean_steer_huber".into(), json!(self.baseline));

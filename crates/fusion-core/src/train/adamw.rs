@@ -147,11 +147,19 @@ struct Update {
     lr: f32,
 }
 
-/// `next_m` (`square = false`) or `next_v` of one element, as candle computes it.
+/// `next_m` (`square = false`) or `next_v` of one element, as candle computes
+/// it, except that a subnormal result is stored as 0.
+///
+/// Why: a weight whose gradient stays 0 (a dead filter) has its first moment
+/// decay by `b1` each step, into the subnormal range after ~800 steps, where it
+/// stays for hundreds more; every multiply on it costs a microcode assist. In
+/// a quick seg-train run a quarter million such moments made each epoch slower
+/// than the last (296, 277, 230 samples/s). The change is below 1.2e-38 per
+/// element, far under `eps`.
 #[inline(always)]
 fn moment(old: f32, g: f32, beta: f32, beta_c: f32, square: bool) -> f32 {
     let g = if square { g * g } else { g };
-    (old * beta + 0.0) + (g * beta_c + 0.0)
+    crate::ops::cpu::flush((old * beta + 0.0) + (g * beta_c + 0.0))
 }
 
 /// Contiguous element range of a layout of `n` elements.
@@ -166,7 +174,7 @@ fn dense(l: &candle_core::Layout, n: usize) -> candle_core::Result<std::ops::Ran
 /// moments and the (contiguous) gradient held by the op: element by element
 /// the same f32 operations in the same order as the tensor path in
 /// [`AdamW::step`] (`+ 0.0` and `* 1.0` are candle's affine terms), so both
-/// give the same bits.
+/// give the same bits, except for moments that [`moment`] flushes to 0.
 struct UpdateOp(Update, Tensor);
 
 /// One moment in place: `m <- b m + (1 - b) g` (or `g^2`); `(b, 1 - b, square)`.
