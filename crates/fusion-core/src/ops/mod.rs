@@ -19,7 +19,7 @@ pub mod gemm;
 pub mod im2col;
 pub mod maxpool;
 pub mod seg_step;
-mod simd;
+pub(crate) mod simd;
 
 pub use conv2d::{conv2d, conv2d_stock, Conv2dOp};
 pub use conv_transpose2d::{conv_transpose2d, conv_transpose2d_stock, ConvTranspose2dOp};

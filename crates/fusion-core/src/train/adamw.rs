@@ -177,6 +177,55 @@ fn dense(l: &candle_core::Layout, n: usize) -> candle_core::Result<std::ops::Ran
 /// give the same bits, except for moments that [`moment`] flushes to 0.
 struct UpdateOp(Update, Tensor);
 
+/// Elements per piece of work of the in-place passes. The seg net's 1.4M
+/// parameters made the serial passes ~4 ms of a 30 ms batch-8 step at 2
+/// threads; variables below two pieces stay on the calling thread.
+const CHUNK: usize = 1 << 15;
+
+/// Runs `f` over matching chunks of `out` and the three inputs (each as long
+/// as `out`), in parallel when `out` is long enough. Element-wise work gives
+/// the same bits however it is split.
+fn par_chunks(
+    out: &mut [f32],
+    a: &[f32],
+    b: &[f32],
+    c: &[f32],
+    f: impl Fn(&mut [f32], &[f32], &[f32], &[f32]) + Sync,
+) {
+    use rayon::prelude::*;
+    if out.len() < 2 * CHUNK {
+        return f(out, a, b, c);
+    }
+    out.par_chunks_mut(CHUNK)
+        .zip(a.par_chunks(CHUNK))
+        .zip(b.par_chunks(CHUNK))
+        .zip(c.par_chunks(CHUNK))
+        .for_each(|(((o, a), b), c)| f(o, a, b, c));
+}
+
+crate::ops::simd::avx512_fn! {
+    /// [`moment`] over a chunk, in place.
+    fn moment_chunk(m: &mut [f32], g: &[f32], beta: f32, beta_c: f32, square: bool) {
+        for (mv, &gv) in m.iter_mut().zip(g) {
+            *mv = moment(*mv, gv, beta, beta_c, square);
+        }
+    }
+}
+
+crate::ops::simd::avx512_fn! {
+    /// The variable's update over a chunk (see [`UpdateOp`]).
+    fn update_chunk(u: Update, t: &mut [f32], m: &[f32], v: &[f32], g: &[f32]) {
+        for (((t, &mv), &vv), &gv) in t.iter_mut().zip(m).zip(v).zip(g) {
+            let next_m = moment(mv, gv, u.b1, u.b1c, false);
+            let next_v = moment(vv, gv, u.b2, u.b2c, true);
+            let m_hat = next_m * u.scale_m + 0.0;
+            let v_hat = next_v * u.scale_v + 0.0;
+            let adjusted = m_hat / (v_hat.sqrt() * 1.0 + u.eps);
+            *t = (*t * u.decay + 0.0) - (adjusted * u.lr + 0.0);
+        }
+    }
+}
+
 /// One moment in place: `m <- b m + (1 - b) g` (or `g^2`); `(b, 1 - b, square)`.
 struct MomentOp(f32, f32, bool);
 
@@ -199,9 +248,10 @@ impl candle_core::InplaceOp2 for MomentOp {
         let n = lm.shape().elem_count();
         let (rm, rg) = (dense(lm, n)?, dense(lg, n)?);
         let MomentOp(beta, beta_c, square) = *self;
-        for (mv, &gv) in m[rm].iter_mut().zip(&g[rg]) {
-            *mv = moment(*mv, gv, beta, beta_c, square);
-        }
+        let g = &g[rg];
+        par_chunks(&mut m[rm], g, g, g, |m, g, _, _| {
+            moment_chunk(m, g, beta, beta_c, square)
+        });
         Ok(())
     }
 }
@@ -234,15 +284,9 @@ impl candle_core::InplaceOp3 for UpdateOp {
         };
         let n = lt.shape().elem_count();
         let (rt, rm, rv, rg) = (dense(lt, n)?, dense(lm, n)?, dense(lv, n)?, dense(lg, n)?);
-        let (m, v, g) = (&m[rm], &v[rv], &g[rg]);
-        for (((t, &mv), &vv), &gv) in theta[rt].iter_mut().zip(m).zip(v).zip(g) {
-            let next_m = moment(mv, gv, u.b1, u.b1c, false);
-            let next_v = moment(vv, gv, u.b2, u.b2c, true);
-            let m_hat = next_m * u.scale_m + 0.0;
-            let v_hat = next_v * u.scale_v + 0.0;
-            let adjusted = m_hat / (v_hat.sqrt() * 1.0 + u.eps);
-            *t = (*t * u.decay + 0.0) - (adjusted * u.lr + 0.0);
-        }
+        par_chunks(&mut theta[rt], &m[rm], &v[rv], &g[rg], |t, m, v, g| {
+            update_chunk(u, t, m, v, g)
+        });
         Ok(())
     }
 }
@@ -616,6 +660,53 @@ mod tests {
             assert_eq!(a, b);
         }
         assert_eq!(ours.step_count(), 10);
+    }
+
+    #[test]
+    fn large_variables_split_over_threads_match_candle_adamw_bit_for_bit() {
+        // 5 chunks and a ragged tail: the in-place passes run in parallel.
+        let n = 4 * CHUNK + 1234;
+        let dev = Device::Cpu;
+        let mut rng = fusion_sim::Rng::new(13);
+        let w0: Vec<f32> = (0..n).map(|_| rng.normal() as f32).collect();
+        let target: Vec<f32> = (0..n).map(|_| rng.normal() as f32).collect();
+        let target = Tensor::from_vec(target, n, &dev).unwrap();
+        let (w1, w2) = (
+            Var::from_slice(&w0, n, &dev).unwrap(),
+            Var::from_slice(&w0, n, &dev).unwrap(),
+        );
+        let cfg = AdamWConfig {
+            lr: 0.01,
+            weight_decay: 0.1,
+            ..Default::default()
+        };
+        let mut ours = AdamW::new(vec![("w".into(), w1.clone())], cfg.clone()).unwrap();
+        let params = candle_nn::ParamsAdamW {
+            lr: cfg.lr,
+            beta1: cfg.beta1,
+            beta2: cfg.beta2,
+            eps: cfg.eps,
+            weight_decay: cfg.weight_decay,
+        };
+        let mut theirs = candle_nn::AdamW::new(vec![w2.clone()], params).unwrap();
+        let loss = |w: &Var| {
+            (w.as_tensor() - &target)
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+        };
+        for _ in 0..5 {
+            ours.backward_step(&loss(&w1)).unwrap();
+            theirs.backward_step(&loss(&w2)).unwrap();
+        }
+        let a = w1.as_tensor().to_vec1::<f32>().unwrap();
+        let b = w2.as_tensor().to_vec1::<f32>().unwrap();
+        assert!(
+            a == b,
+            "the parallel in-place update differs from candle-nn's"
+        );
     }
 
     #[test]
