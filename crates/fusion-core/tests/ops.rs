@@ -256,6 +256,17 @@ fn seg_net_trains_to_the_same_loss_with_either_kernels() {
     for (i, (a, b)) in fused.iter().zip(&stock).enumerate() {
         assert!((a - b).abs() <= 1e-4 * b.abs(), "step {i}: {a} vs {b}");
     }
+    // The fused whole-net step seg-train takes on the CPU, step for step.
+    let (vm, net) = build(7, |vb| SegNet::new(&SegNetConfig::default(), vb));
+    let mut opt = AdamW::from_varmap(&vm, AdamWConfig::default()).unwrap();
+    for (i, b) in stock.iter().enumerate() {
+        let (a, grads) = net.fused_loss_and_grads(&x, &t, None).unwrap().unwrap();
+        opt.step(&grads).unwrap();
+        assert!(
+            (a - b).abs() <= 1e-4 * b.abs(),
+            "fused step {i}: {a} vs {b}"
+        );
+    }
 }
 
 #[test]
