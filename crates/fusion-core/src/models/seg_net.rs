@@ -311,16 +311,7 @@ impl SegNet {
                 targets.dims()
             )
         }
-        let targets: Vec<u32> = match targets.dtype() {
-            DType::U8 => targets
-                .flatten_all()?
-                .to_vec1::<u8>()?
-                .into_iter()
-                .map(u32::from)
-                .collect(),
-            DType::U32 => targets.flatten_all()?.to_vec1::<u32>()?,
-            d => bail!("seg net: targets must be u8 or u32, got {d:?}"),
-        };
+        let targets = crate::train::loss::class_ids(targets)?;
         let class_weights = match class_weights {
             Some(w) => Some(w.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?),
             None => None,

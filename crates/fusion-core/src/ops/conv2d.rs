@@ -20,7 +20,7 @@ use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::cpu::{
     f32_slice, fill_bias, par_zeroed, relu_grad_and_bias, relu_in_place, split_gradients,
-    tensor_f32, transpose_add, with_scratch,
+    tensor_f32, transpose_add, with_scratch, SampleKernel,
 };
 use super::gemm::{matmul, Mat};
 use super::im2col::Geometry;
@@ -148,23 +148,25 @@ impl ConvSample {
         })
     }
 
-    /// Elements of one input sample.
-    pub fn in_len(&self) -> usize {
-        self.g.input_len()
-    }
-
-    /// Elements of one output sample.
-    pub fn out_len(&self) -> usize {
-        self.co * self.g.cols()
-    }
-
     /// Elements of the weight `[Co, Ci, k, k]`.
     pub fn weight_len(&self) -> usize {
         self.co * self.g.rows()
     }
+}
+
+impl SampleKernel for ConvSample {
+    /// Elements of one input sample.
+    fn in_len(&self) -> usize {
+        self.g.input_len()
+    }
+
+    /// Elements of one output sample.
+    fn out_len(&self) -> usize {
+        self.co * self.g.cols()
+    }
 
     /// `y_b = relu?(W col(x_b) + bias)`.
-    pub fn forward(&self, x_b: &[f32], w: &[f32], bias: &[f32], y_b: &mut [f32]) {
+    fn forward(&self, x_b: &[f32], w: &[f32], bias: &[f32], y_b: &mut [f32]) {
         let (kk, n) = (self.g.rows(), self.g.cols());
         with_scratch([kk * n], |[col]| {
             self.g.im2col(x_b, col);
@@ -180,8 +182,7 @@ impl ConvSample {
     /// Backward from the output `y_b` and its gradient `gy_b`: adds this
     /// sample's `dW^T` (`[Ci k k, Co]`, transposed, see below) to `dwt` and
     /// its bias gradient to `db`; writes the input gradient to `dx_b` if given.
-    #[allow(clippy::too_many_arguments)]
-    pub fn backward(
+    fn backward(
         &self,
         x_b: &[f32],
         y_b: &[f32],
@@ -208,6 +209,13 @@ impl ConvSample {
                 self.g.col2im(col, dx_b);
             }
         });
+    }
+    fn param_lens(&self) -> (usize, usize) {
+        (self.weight_len(), self.co)
+    }
+
+    fn dwt_dims(&self) -> (usize, usize) {
+        (self.g.rows(), self.co)
     }
 }
 

@@ -20,7 +20,7 @@ use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::cpu::{
     f32_slice, fill_bias, par_zeroed, relu_grad_and_bias, relu_in_place, split_gradients,
-    tensor_f32, transpose_add, with_scratch,
+    tensor_f32, transpose_add, with_scratch, SampleKernel,
 };
 use super::gemm::{matmul, Mat};
 use super::im2col::Geometry;
@@ -150,23 +150,25 @@ impl ConvTransposeSample {
         (g.ho == side && g.wo == side && side > 0).then_some(Self { ci, g, relu })
     }
 
-    /// Elements of one input sample.
-    pub fn in_len(&self) -> usize {
-        self.ci * self.g.cols()
-    }
-
-    /// Elements of one output sample.
-    pub fn out_len(&self) -> usize {
-        self.g.input_len()
-    }
-
     /// Elements of the weight `[Ci, Co, k, k]`.
     pub fn weight_len(&self) -> usize {
         self.ci * self.g.rows()
     }
+}
+
+impl SampleKernel for ConvTransposeSample {
+    /// Elements of one input sample.
+    fn in_len(&self) -> usize {
+        self.ci * self.g.cols()
+    }
+
+    /// Elements of one output sample.
+    fn out_len(&self) -> usize {
+        self.g.input_len()
+    }
 
     /// `y_b = relu?(bias + col2im(W^T x_b))`.
-    pub fn forward(&self, x_b: &[f32], w: &[f32], bias: &[f32], y_b: &mut [f32]) {
+    fn forward(&self, x_b: &[f32], w: &[f32], bias: &[f32], y_b: &mut [f32]) {
         let (rows, n) = (self.g.rows(), self.g.cols());
         with_scratch([rows * n], |[col]| {
             // col [Co k k, H W] = W^T [Co k k, Ci] * x_b [Ci, H W]
@@ -183,8 +185,7 @@ impl ConvTransposeSample {
     /// Backward from the output `y_b` and its gradient `gy_b`: adds this
     /// sample's `dW^T` (`[Co k k, Ci]`) to `dwt` and its bias gradient to
     /// `db`; writes the input gradient to `dx_b` if given.
-    #[allow(clippy::too_many_arguments)]
-    pub fn backward(
+    fn backward(
         &self,
         x_b: &[f32],
         y_b: &[f32],
@@ -208,6 +209,13 @@ impl ConvTransposeSample {
                 matmul(dx_b, wm, dcolm, false);
             }
         });
+    }
+    fn param_lens(&self) -> (usize, usize) {
+        (self.weight_len(), self.g.c)
+    }
+
+    fn dwt_dims(&self) -> (usize, usize) {
+        (self.g.rows(), self.ci)
     }
 }
 

@@ -45,6 +45,34 @@ pub fn with_f32_slices<R>(ts: &[&Tensor], op: &str, f: impl FnOnce(&[&[f32]]) ->
     Ok(f(&slices))
 }
 
+/// The per-sample kernels of a conv-like layer (conv, transposed conv): what
+/// the ops run for each sample of a batch, and what a whole-network step
+/// ([`super::seg_step`]) chains. `backward` adds the sample's `dW^T` (of
+/// [`Self::dwt_dims`]) to `dwt` and its bias gradient to `db`, and writes the
+/// input gradient to `dx_b` if given.
+pub trait SampleKernel {
+    /// Elements of one input sample.
+    fn in_len(&self) -> usize;
+    /// Elements of one output sample.
+    fn out_len(&self) -> usize;
+    /// `(weight, bias)` element counts.
+    fn param_lens(&self) -> (usize, usize);
+    /// `dW^T`'s `(rows, cols)`, as `backward` accumulates it.
+    fn dwt_dims(&self) -> (usize, usize);
+    fn forward(&self, x_b: &[f32], w: &[f32], bias: &[f32], y_b: &mut [f32]);
+    #[allow(clippy::too_many_arguments)]
+    fn backward(
+        &self,
+        x_b: &[f32],
+        y_b: &[f32],
+        gy_b: &[f32],
+        w: &[f32],
+        dwt: &mut [f32],
+        db: &mut [f32],
+        dx_b: Option<&mut [f32]>,
+    );
+}
+
 thread_local! {
     /// A stack of growable buffers per thread, reused across calls (rayon's
     /// workers live as long as the process, so after the first step nothing

@@ -34,6 +34,7 @@ use super::conv2d::ConvSample;
 use super::conv_transpose2d::ConvTransposeSample;
 use super::cpu::{
     is_subnormal_or_zero, par_ranges, par_zeroed, relu_in_place, transpose_add, with_scratch,
+    SampleKernel,
 };
 use super::cross_entropy::ce_sample;
 use super::gemm::{par_matmul, Mat};
@@ -191,71 +192,38 @@ pub fn seg_loss_and_grads(
     let (flat, emb, hidden) = (enc_fc.inputs, enc_fc.outputs, dec_fc.outputs);
 
     // 1. Encoder forward, sample-major: sample i's activations of every conv.
-    let enc_at = offsets(convs.iter().map(|l| l.shape.out_len()));
-    let per_enc = enc_at[convs.len()];
+    let encoder = Chain::new(convs);
+    let per_enc = encoder.len();
     let (enc, _) = par_zeroed(b, per_enc, 0, |range, part| {
         for (acts, i) in part.chunks_exact_mut(per_enc).zip(range) {
-            let x_i = &x[i * per_image..(i + 1) * per_image];
-            for (l, layer) in convs.iter().enumerate() {
-                let (done, rest) = acts.split_at_mut(enc_at[l]);
-                let input = if l == 0 { x_i } else { &done[enc_at[l - 1]..] };
-                let out = &mut rest[..enc_at[l + 1] - enc_at[l]];
-                layer.shape.forward(input, layer.weight, layer.bias, out);
-            }
+            encoder.forward(&x[i * per_image..(i + 1) * per_image], acts);
         }
     });
 
     // 2. Dense layers over the batch: f [B, flat] -> z [B, emb] -> h [B, hidden].
-    let last_enc = enc_at[convs.len() - 1]..per_enc;
     let mut f = Vec::with_capacity(b * flat);
     for acts in enc.chunks_exact(per_enc) {
-        f.extend_from_slice(&acts[last_enc.clone()]);
+        f.extend_from_slice(encoder.output(acts));
     }
     let z = dense_forward(enc_fc, &f, b);
     let mut h = dense_forward(dec_fc, &z, b);
     relu_in_place(&mut h);
 
     // 3. Decoder, loss and decoder backward per sample, down to dL/dh.
-    let dec_at = offsets(deconvs.iter().map(|l| l.shape.out_len()));
-    let n_dec = deconvs.len();
-    let per_dec = dec_at[n_dec];
-    let widest = deconvs.iter().map(|l| l.shape.out_len()).max().unwrap_or(0);
+    let decoder = Chain::new(deconvs);
+    let widest = decoder.widest();
     let (mut dh, decoded) = par_zeroed(b, hidden, 0, |range, part| {
-        let mut partial =
-            zero_partials(deconvs.iter().map(|l| (l.shape.weight_len(), l.shape.g.c)));
+        let mut partial = decoder.zero_partials();
         let mut nll = 0f64;
-        with_scratch([per_dec, widest, widest], |[acts, ga, gb]| {
+        with_scratch([decoder.len(), widest, widest], |[acts, ga, gb]| {
             for (dh_i, i) in part.chunks_exact_mut(hidden).zip(range) {
                 let h_i = &h[i * hidden..(i + 1) * hidden];
-                for (l, layer) in deconvs.iter().enumerate() {
-                    let (done, rest) = acts.split_at_mut(dec_at[l]);
-                    let input = if l == 0 { h_i } else { &done[dec_at[l - 1]..] };
-                    let out = &mut rest[..dec_at[l + 1] - dec_at[l]];
-                    layer.shape.forward(input, layer.weight, layer.bias, out);
-                }
-                let logits = &acts[dec_at[n_dec - 1]..per_dec];
+                decoder.forward(h_i, acts);
+                let logits = decoder.output(acts);
                 let t_i = &targets[i * pixels..(i + 1) * pixels];
-                let (mut gy, mut gx) = (&mut ga[..], &mut gb[..]);
-                let dlogits = Some(&mut gy[..logits.len()]);
+                let dlogits = Some(&mut ga[..logits.len()]);
                 nll += ce_sample(logits, t_i, class_weights, classes, dlogits, scale);
-                for (l, layer) in deconvs.iter().enumerate().rev() {
-                    let y = &acts[dec_at[l]..dec_at[l + 1]];
-                    let input = if l == 0 {
-                        h_i
-                    } else {
-                        &acts[dec_at[l - 1]..dec_at[l]]
-                    };
-                    let dx = if l == 0 {
-                        &mut dh_i[..]
-                    } else {
-                        &mut gx[..input.len()]
-                    };
-                    let (dwt, db) = &mut partial[l];
-                    layer
-                        .shape
-                        .backward(input, y, &gy[..y.len()], layer.weight, dwt, db, Some(dx));
-                    std::mem::swap(&mut gy, &mut gx);
-                }
+                decoder.backward(h_i, acts, ga, gb, &mut partial, Some(dh_i));
             }
         });
         (nll, partial)
@@ -284,31 +252,17 @@ pub fn seg_loss_and_grads(
     let (dz_m, w_e) = (Mat::rows(&dz, b, emb), Mat::rows(enc_fc.weight, emb, flat));
     par_matmul(&mut df, dz_m, w_e, false);
 
-    // 5. Encoder backward per sample.
-    let widest = convs.iter().map(|l| l.shape.out_len()).max().unwrap_or(0);
+    // 5. Encoder backward per sample (the first conv is fed with data: no
+    // input gradient).
+    let widest = encoder.widest();
     let encoded = par_ranges(b, |range| {
-        let mut partial = zero_partials(convs.iter().map(|l| (l.shape.weight_len(), l.shape.co)));
+        let mut partial = encoder.zero_partials();
         with_scratch([widest, widest], |[ga, gb]| {
             for i in range {
                 let acts = &enc[i * per_enc..(i + 1) * per_enc];
                 let x_i = &x[i * per_image..(i + 1) * per_image];
-                let (mut gy, mut gx) = (&mut ga[..], &mut gb[..]);
-                gy[..flat].copy_from_slice(&df[i * flat..(i + 1) * flat]);
-                for (l, layer) in convs.iter().enumerate().rev() {
-                    let y = &acts[enc_at[l]..enc_at[l + 1]];
-                    let input = if l == 0 {
-                        x_i
-                    } else {
-                        &acts[enc_at[l - 1]..enc_at[l]]
-                    };
-                    // The first conv is fed with data: no input gradient.
-                    let dx = (l > 0).then(|| &mut gx[..input.len()]);
-                    let (dwt, db) = &mut partial[l];
-                    layer
-                        .shape
-                        .backward(input, y, &gy[..y.len()], layer.weight, dwt, db, dx);
-                    std::mem::swap(&mut gy, &mut gx);
-                }
+                ga[..flat].copy_from_slice(&df[i * flat..(i + 1) * flat]);
+                encoder.backward(x_i, acts, ga, gb, &mut partial, None);
             }
         });
         partial
@@ -321,14 +275,8 @@ pub fn seg_loss_and_grads(
         nll += l;
         dec_parts.push(p);
     }
-    let conv_grads = reduce(encoded, |l| {
-        let s = &convs[l].shape;
-        (s.g.rows(), s.co)
-    });
-    let deconv_grads = reduce(dec_parts, |l| {
-        let s = &deconvs[l].shape;
-        (s.g.rows(), s.ci)
-    });
+    let conv_grads = encoder.reduce(encoded);
+    let deconv_grads = decoder.reduce(dec_parts);
     Ok((
         nll / weight_sum,
         SegGrads {
@@ -338,6 +286,112 @@ pub fn seg_loss_and_grads(
             deconvs: deconv_grads,
         },
     ))
+}
+
+/// Layers each fed by the one before, run on one sample; a sample's
+/// activations are kept back to back in one buffer (`at`: their offsets).
+struct Chain<'l, 'a, S> {
+    layers: &'l [Layer<'a, S>],
+    at: Vec<usize>,
+}
+
+impl<'l, 'a, S: SampleKernel> Chain<'l, 'a, S> {
+    fn new(layers: &'l [Layer<'a, S>]) -> Self {
+        let at = offsets(layers.iter().map(|l| l.shape.out_len()));
+        Self { layers, at }
+    }
+
+    /// Elements of one sample's activations, all layers.
+    fn len(&self) -> usize {
+        self.at[self.layers.len()]
+    }
+
+    /// The largest single activation (the gradient buffers' size).
+    fn widest(&self) -> usize {
+        self.layers
+            .iter()
+            .map(|l| l.shape.out_len())
+            .max()
+            .unwrap_or(0)
+    }
+
+    /// The last layer's output within `acts`.
+    fn output<'b>(&self, acts: &'b [f32]) -> &'b [f32] {
+        &acts[self.at[self.layers.len() - 1]..self.len()]
+    }
+
+    /// Every layer's output, from `input`, into `acts`.
+    fn forward(&self, input: &[f32], acts: &mut [f32]) {
+        for (l, layer) in self.layers.iter().enumerate() {
+            let (done, rest) = acts.split_at_mut(self.at[l]);
+            let x = if l == 0 {
+                input
+            } else {
+                &done[self.at[l - 1]..]
+            };
+            let out = &mut rest[..self.at[l + 1] - self.at[l]];
+            layer.shape.forward(x, layer.weight, layer.bias, out);
+        }
+    }
+
+    /// Backward from the last output's gradient, which `gy` holds (it and
+    /// `gx` are [`Self::widest`] scratch, both overwritten), adding each
+    /// layer's `dW^T` / `db` to `partial`; the first layer's input gradient
+    /// into `dx0` if given.
+    fn backward<'g>(
+        &self,
+        input: &[f32],
+        acts: &[f32],
+        mut gy: &'g mut [f32],
+        mut gx: &'g mut [f32],
+        partial: &mut Partials,
+        mut dx0: Option<&mut [f32]>,
+    ) {
+        for (l, layer) in self.layers.iter().enumerate().rev() {
+            let y = &acts[self.at[l]..self.at[l + 1]];
+            let x = if l == 0 {
+                input
+            } else {
+                &acts[self.at[l - 1]..self.at[l]]
+            };
+            let dx = if l == 0 {
+                dx0.as_deref_mut()
+            } else {
+                Some(&mut gx[..x.len()])
+            };
+            let (dwt, db) = &mut partial[l];
+            let g = &gy[..y.len()];
+            layer.shape.backward(x, y, g, layer.weight, dwt, db, dx);
+            std::mem::swap(&mut gy, &mut gx);
+        }
+    }
+
+    /// Zeroed `(dW^T, db)` accumulators, one per layer.
+    fn zero_partials(&self) -> Partials {
+        let lens = self.layers.iter().map(|l| l.shape.param_lens());
+        lens.map(|(w, b)| (vec![0f32; w], vec![0f32; b])).collect()
+    }
+
+    /// Adds the threads' partials in order and transposes each `dW^T` into `dW`.
+    fn reduce(&self, parts: Vec<Partials>) -> Partials {
+        let mut parts = parts.into_iter();
+        let mut sum = parts.next().unwrap_or_default();
+        for p in parts {
+            for ((sw, sb), (pw, pb)) in sum.iter_mut().zip(p) {
+                add_into(sw, &pw);
+                add_into(sb, &pb);
+            }
+        }
+        sum.into_iter()
+            .zip(self.layers)
+            .map(|((dwt, db), layer)| {
+                let (r, c) = layer.shape.dwt_dims();
+                let mut dw = vec![0f32; dwt.len()];
+                transpose_add(&dwt, r, c, &mut dw);
+                (dw, db)
+            })
+            .collect()
+    }
 }
 
 /// `x [B, in] W^T + b` -> `[B, out]`.
@@ -370,33 +424,6 @@ fn relu_grad_columns(g: &mut [f32], y: &[f32], n: usize) -> Vec<f32> {
         *gv = if keep { *gv } else { 0.0 };
     }
     column_sums(g, n)
-}
-
-/// Zeroed `(dW^T, db)` accumulators of the given `(weight, bias)` lengths.
-fn zero_partials(lens: impl Iterator<Item = (usize, usize)>) -> Partials {
-    lens.map(|(w, b)| (vec![0f32; w], vec![0f32; b])).collect()
-}
-
-/// Adds the threads' partials in order and transposes each `dW^T` (`[r, c]`
-/// from `dims(layer)`) into `dW`.
-fn reduce(parts: Vec<Partials>, dims: impl Fn(usize) -> (usize, usize)) -> Partials {
-    let mut parts = parts.into_iter();
-    let mut sum = parts.next().unwrap_or_default();
-    for p in parts {
-        for ((sw, sb), (pw, pb)) in sum.iter_mut().zip(p) {
-            add_into(sw, &pw);
-            add_into(sb, &pb);
-        }
-    }
-    sum.into_iter()
-        .enumerate()
-        .map(|(l, (dwt, db))| {
-            let (r, c) = dims(l);
-            let mut dw = vec![0f32; dwt.len()];
-            transpose_add(&dwt, r, c, &mut dw);
-            (dw, db)
-        })
-        .collect()
 }
 
 fn add_into(acc: &mut [f32], v: &[f32]) {

@@ -620,6 +620,17 @@ mod tests {
         (pred - y).unwrap().sqr().unwrap().mean_all().unwrap()
     }
 
+    /// The same settings for candle-nn's AdamW.
+    fn candle_params(cfg: &AdamWConfig) -> candle_nn::ParamsAdamW {
+        candle_nn::ParamsAdamW {
+            lr: cfg.lr,
+            beta1: cfg.beta1,
+            beta2: cfg.beta2,
+            eps: cfg.eps,
+            weight_decay: cfg.weight_decay,
+        }
+    }
+
     #[test]
     fn matches_candle_adamw_bit_for_bit_over_10_steps() {
         let (x, y, w0, b0) = problem(11);
@@ -642,13 +653,7 @@ mod tests {
             cfg.clone(),
         )
         .unwrap();
-        let params = candle_nn::ParamsAdamW {
-            lr: cfg.lr,
-            beta1: cfg.beta1,
-            beta2: cfg.beta2,
-            eps: cfg.eps,
-            weight_decay: cfg.weight_decay,
-        };
+        let params = candle_params(&cfg);
         let mut theirs = candle_nn::AdamW::new(vec![w2.clone(), b2.clone()], params).unwrap();
         for _ in 0..10 {
             ours.backward_step(&loss(&w1, &b1, &x, &y)).unwrap();
@@ -681,13 +686,7 @@ mod tests {
             ..Default::default()
         };
         let mut ours = AdamW::new(vec![("w".into(), w1.clone())], cfg.clone()).unwrap();
-        let params = candle_nn::ParamsAdamW {
-            lr: cfg.lr,
-            beta1: cfg.beta1,
-            beta2: cfg.beta2,
-            eps: cfg.eps,
-            weight_decay: cfg.weight_decay,
-        };
+        let params = candle_params(&cfg);
         let mut theirs = candle_nn::AdamW::new(vec![w2.clone()], params).unwrap();
         let loss = |w: &Var| {
             (w.as_tensor() - &target)

@@ -35,6 +35,16 @@ pub fn pixel_cross_entropy(
     pixel_cross_entropy_with(logits, targets, class_weights, Kernels::Fused)
 }
 
+/// A u8 or u32 tensor of class ids as a flat `Vec<u32>`.
+pub fn class_ids(targets: &Tensor) -> Result<Vec<u32>> {
+    let flat = targets.flatten_all()?;
+    match targets.dtype() {
+        DType::U8 => Ok(flat.to_vec1::<u8>()?.into_iter().map(u32::from).collect()),
+        DType::U32 => flat.to_vec1::<u32>(),
+        d => bail!("class ids must be u8 or u32, got {d:?}"),
+    }
+}
+
 /// [`pixel_cross_entropy`] with the kernels chosen: `Fused` is the one-pass
 /// custom op on f32 CPU logits (stock ops elsewhere), `Candle` always the
 /// stock ops (permute to `[N, C]`, `log_softmax`, gather).
@@ -73,15 +83,7 @@ pub fn pixel_cross_entropy_with(
     if !fused {
         return pixel_cross_entropy_stock(logits, targets, class_weights);
     }
-    let ids: Vec<u32> = match targets.dtype() {
-        DType::U8 => targets
-            .flatten_all()?
-            .to_vec1::<u8>()?
-            .into_iter()
-            .map(u32::from)
-            .collect(),
-        _ => targets.flatten_all()?.to_vec1::<u32>()?,
-    };
+    let ids = class_ids(targets)?;
     if let Some(&max) = ids.iter().max() {
         if max as usize >= c {
             bail!("cross-entropy: class id {max} out of range for {c} classes")
