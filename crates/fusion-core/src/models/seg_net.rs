@@ -386,8 +386,9 @@ impl SegNet {
         for (i, l) in self.deconvs.iter().enumerate() {
             let co = l.weight().dim(1)?;
             let relu = i + 1 < self.deconvs.len();
-            let shape = ConvTransposeSample::new(c_in, side, co, KERNEL, STRIDE, PADDING, relu)
-                .ok_or_else(bad)?;
+            let shape =
+                ConvTransposeSample::new(c_in, (side, side), co, KERNEL, STRIDE, PADDING, relu)
+                    .ok_or_else(bad)?;
             deconvs.push(Layer {
                 shape,
                 weight: p[at + 2 * i],

@@ -19,7 +19,7 @@
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::cpu::{
-    f32_slice, fill_bias, par_zeroed, relu_grad_and_bias, relu_in_place, split_gradients,
+    add_into, f32_slice, fill_bias, par_zeroed, relu_grad_and_bias, relu_in_place, split_gradients,
     tensor_f32, transpose_add, with_scratch, SampleKernel,
 };
 use super::gemm::{matmul, Mat};
@@ -217,6 +217,10 @@ impl SampleKernel for ConvSample {
     fn dwt_dims(&self) -> (usize, usize) {
         (self.g.rows(), self.co)
     }
+
+    fn relu(&self) -> bool {
+        self.relu
+    }
 }
 
 impl CustomOp3 for Conv2dOp {
@@ -331,9 +335,7 @@ impl CustomOp3 for Conv2dBackward {
         debug_assert_eq!(out.len(), dx_len);
         out.resize(dx_len + dw_len + d.co, 0.0);
         for p in &partials {
-            for (a, v) in out[dx_len..].iter_mut().zip(p) {
-                *a += v;
-            }
+            add_into(&mut out[dx_len..], p);
         }
         let len = out.len();
         Ok((CpuStorage::F32(out), Shape::from(len)))

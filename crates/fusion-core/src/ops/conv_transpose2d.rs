@@ -19,7 +19,7 @@
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::cpu::{
-    f32_slice, fill_bias, par_zeroed, relu_grad_and_bias, relu_in_place, split_gradients,
+    add_into, f32_slice, fill_bias, par_zeroed, relu_grad_and_bias, relu_in_place, split_gradients,
     tensor_f32, transpose_add, with_scratch, SampleKernel,
 };
 use super::gemm::{matmul, Mat};
@@ -101,13 +101,11 @@ impl ConvTranspose2dOp {
             bail!("{NAME}: bias {:?}, want [{co}]", bias.shape().dims())
         }
         let (s, p) = (self.stride, self.padding);
-        let size = |n: usize| ((n.max(1) - 1) * s + k).checked_sub(2 * p);
-        let (Some(ho), Some(wo)) = (size(h), size(wd)) else {
-            bail!("{NAME}: padding {p} too large for kernel {k}")
-        };
-        match Geometry::conv(co, ho, wo, k, s, p) {
-            Some(g) if g.ho == h && g.wo == wd && h > 0 && wd > 0 => Ok(Dims { b, ci, g }),
-            _ => bail!("{NAME}: kernel {k} stride {s} padding {p} does not fit {h}x{wd}"),
+        match ConvTransposeSample::new(ci, (h, wd), co, k, s, p, self.relu) {
+            Some(sample) => Ok(Dims { b, ci, g: sample.g }),
+            None => bail!(
+                "{NAME}: kernel {k} stride {s} padding {p} does not fit {h}x{wd} (padding too large for the kernel, or no output size maps back to it)"
+            ),
         }
     }
 }
@@ -134,20 +132,21 @@ pub struct ConvTransposeSample {
 }
 
 impl ConvTransposeSample {
-    /// From a `side x side` input; `None` when the sizes do not fit.
+    /// From an `h x w` input; `None` when the sizes do not fit (the padding
+    /// is too large for the kernel, or no output size maps back to `h x w`).
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         ci: usize,
-        side: usize,
+        (h, w): (usize, usize),
         co: usize,
         k: usize,
         s: usize,
         p: usize,
         relu: bool,
     ) -> Option<Self> {
-        let out = ((side.max(1) - 1) * s + k).checked_sub(2 * p)?;
-        let g = Geometry::conv(co, out, out, k, s, p)?;
-        (g.ho == side && g.wo == side && side > 0).then_some(Self { ci, g, relu })
+        let size = |n: usize| ((n.max(1) - 1) * s + k).checked_sub(2 * p);
+        let g = Geometry::conv(co, size(h)?, size(w)?, k, s, p)?;
+        (g.ho == h && g.wo == w && h > 0 && w > 0).then_some(Self { ci, g, relu })
     }
 
     /// Elements of the weight `[Ci, Co, k, k]`.
@@ -216,6 +215,10 @@ impl SampleKernel for ConvTransposeSample {
 
     fn dwt_dims(&self) -> (usize, usize) {
         (self.g.rows(), self.ci)
+    }
+
+    fn relu(&self) -> bool {
+        self.relu
     }
 }
 
@@ -329,9 +332,7 @@ impl CustomOp3 for ConvTranspose2dBackward {
         debug_assert_eq!(out.len(), dx_len);
         out.resize(dx_len + dw_len + co, 0.0);
         for p in &partials {
-            for (a, v) in out[dx_len..].iter_mut().zip(p) {
-                *a += v;
-            }
+            add_into(&mut out[dx_len..], p);
         }
         let len = out.len();
         Ok((CpuStorage::F32(out), Shape::from(len)))

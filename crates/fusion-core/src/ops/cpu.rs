@@ -59,6 +59,8 @@ pub trait SampleKernel {
     fn param_lens(&self) -> (usize, usize);
     /// `dW^T`'s `(rows, cols)`, as `backward` accumulates it.
     fn dwt_dims(&self) -> (usize, usize);
+    /// Whether the layer ends in a ReLU.
+    fn relu(&self) -> bool;
     fn forward(&self, x_b: &[f32], w: &[f32], bias: &[f32], y_b: &mut [f32]);
     #[allow(clippy::too_many_arguments)]
     fn backward(
@@ -130,6 +132,29 @@ pub fn par_ranges<T: Send>(n: usize, f: impl Fn(Range<usize>) -> T + Sync) -> Ve
     par_ranges_mut::<T, u8>(n, &mut [], 0, |r, _| f(r))
 }
 
+/// `out` cut into one part per range, `per` elements per item of the range.
+pub fn split_by_ranges<'a, E>(
+    out: &'a mut [E],
+    ranges: &[Range<usize>],
+    per: usize,
+) -> Vec<&'a mut [E]> {
+    let mut parts = Vec::with_capacity(ranges.len());
+    let mut rest = out;
+    for r in ranges {
+        let (head, tail) = std::mem::take(&mut rest).split_at_mut(r.len() * per);
+        parts.push(head);
+        rest = tail;
+    }
+    parts
+}
+
+/// `acc += v`, element by element.
+pub fn add_into(acc: &mut [f32], v: &[f32]) {
+    for (a, &x) in acc.iter_mut().zip(v) {
+        *a += x;
+    }
+}
+
 /// As [`par_ranges`], with each range's own part of `out` (`per` elements per
 /// item, `out.len() >= n * per`; `per = 0` gives empty parts). A single
 /// range, or fewer than [`SERIAL_BELOW`] output elements in all (with `per >
@@ -141,13 +166,7 @@ pub fn par_ranges_mut<T: Send, E: Send>(
     f: impl Fn(Range<usize>, &mut [E]) -> T + Sync,
 ) -> Vec<T> {
     let ranges = batch_ranges(n);
-    let mut parts: Vec<&mut [E]> = Vec::with_capacity(ranges.len());
-    let mut rest = out;
-    for r in &ranges {
-        let (head, tail) = std::mem::take(&mut rest).split_at_mut(r.len() * per);
-        parts.push(head);
-        rest = tail;
-    }
+    let parts = split_by_ranges(out, &ranges, per);
     // Small outputs (a batch-1 pool: 5 x 31 x 31) cost less on this thread
     // than waking another: with 2 threads, batch-1 inference took 1.46 ms
     // against 0.80 ms with 1, mostly in wake-ups.
@@ -229,10 +248,7 @@ avx512_fn! {
             let (gs, ys, out) = (&grad[r.clone()], &y[r.clone()], &mut g[r]);
             if relu {
                 for ((o, &gv), &yv) in out.iter_mut().zip(gs).zip(ys) {
-                    // One select, no branch: `if yv > 0.0 { flush(gv) }` compiled
-                    // to a scalar branchy loop (35% slower depth step).
-                    let keep = (yv > 0.0) & !is_subnormal_or_zero(gv);
-                    *o = if keep { gv } else { 0.0 };
+                    *o = relu_grad(gv, yv);
                 }
             } else {
                 for (o, &gv) in out.iter_mut().zip(gs) {
@@ -298,6 +314,19 @@ pub fn flush(v: f32) -> f32 {
         0.0
     } else {
         v
+    }
+}
+
+/// The gradient `g` through a ReLU whose output was `y`, subnormals flushed
+/// ([`flush`]). One select, no branch: `if y > 0.0 { flush(g) }` compiled to
+/// a scalar branchy loop (35% slower depth step).
+#[inline(always)]
+pub fn relu_grad(g: f32, y: f32) -> f32 {
+    let keep = (y > 0.0) & !is_subnormal_or_zero(g);
+    if keep {
+        g
+    } else {
+        0.0
     }
 }
 

@@ -57,11 +57,6 @@ impl PixelCrossEntropy {
         }
     }
 
-    #[inline(always)]
-    fn weight(&self, t: u32) -> f32 {
-        self.weights.as_ref().map_or(1.0, |w| w[t as usize])
-    }
-
     fn dims(&self, l: &Layout) -> Result<(usize, usize, usize)> {
         let (b, c, h, w) = l.shape().dims4()?;
         let n = h * w;
@@ -87,10 +82,16 @@ impl PixelCrossEntropy {
 
     /// `sum_i w[t_i]` over every pixel.
     fn weight_sum(&self) -> f64 {
-        match &self.weights {
-            None => self.targets.len() as f64,
-            Some(_) => self.targets.iter().map(|&t| self.weight(t) as f64).sum(),
-        }
+        weight_sum(&self.targets, self.weights.as_deref())
+    }
+}
+
+/// `sum_i w[t_i]` over the pixels' class ids (their count without weights):
+/// the loss's denominator.
+pub fn weight_sum(targets: &[u32], weights: Option<&[f32]>) -> f64 {
+    match weights {
+        None => targets.len() as f64,
+        Some(w) => targets.iter().map(|&t| f64::from(w[t as usize])).sum(),
     }
 }
 
@@ -246,9 +247,10 @@ impl CustomOp1 for PixelCrossEntropy {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (b, c, n) = self.dims(l)?;
         let z = f32_slice(s, l, NAME, "logits")?;
+        let weight_sum = self.weight_sum();
         let partials = if self.with_grad {
             // The gradient for an upstream 1 (`loss.backward()`), kept for `bwd`.
-            let scale = (1.0 / self.weight_sum()) as f32;
+            let scale = (1.0 / weight_sum) as f32;
             let (dz, partials) = par_zeroed(b, c * n, 0, |range, part| {
                 ce_kernel(self, z, (c, n), range, Some(part), scale)
             });
@@ -259,7 +261,7 @@ impl CustomOp1 for PixelCrossEntropy {
         } else {
             par_ranges(b, |range| ce_kernel(self, z, (c, n), range, None, 0.0))
         };
-        let loss = partials.iter().sum::<f64>() / self.weight_sum();
+        let loss = partials.iter().sum::<f64>() / weight_sum;
         Ok((CpuStorage::F32(vec![loss as f32]), Shape::from(())))
     }
 

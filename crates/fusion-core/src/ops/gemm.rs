@@ -46,9 +46,7 @@ impl<'a> Mat<'a> {
             cs: m,
         }
     }
-}
 
-impl<'a> Mat<'a> {
     /// Rows `r` of this matrix (a view of the same buffer).
     pub fn row_range(self, r: std::ops::Range<usize>) -> Self {
         assert!(
@@ -122,13 +120,7 @@ pub fn par_matmul(dst: &mut [f32], lhs: Mat<'_>, rhs: Mat<'_>, accumulate: bool)
     let (m, n) = (lhs.m, rhs.n);
     assert!(dst.len() >= m * n, "gemm: dst {} < {m}x{n}", dst.len());
     let ranges = super::cpu::batch_ranges(m);
-    let mut parts = Vec::with_capacity(ranges.len());
-    let mut rest = &mut dst[..m * n];
-    for r in &ranges {
-        let (head, tail) = std::mem::take(&mut rest).split_at_mut(r.len() * n);
-        parts.push(head);
-        rest = tail;
-    }
+    let parts = super::cpu::split_by_ranges(&mut dst[..m * n], &ranges, n);
     ranges
         .into_par_iter()
         .zip(parts)

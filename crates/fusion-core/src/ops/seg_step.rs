@@ -33,10 +33,10 @@
 use super::conv2d::ConvSample;
 use super::conv_transpose2d::ConvTransposeSample;
 use super::cpu::{
-    is_subnormal_or_zero, par_ranges, par_zeroed, relu_in_place, transpose_add, with_scratch,
+    add_into, par_ranges, par_zeroed, relu_grad, relu_in_place, transpose_add, with_scratch,
     SampleKernel,
 };
-use super::cross_entropy::ce_sample;
+use super::cross_entropy::{ce_sample, weight_sum};
 use super::gemm::{par_matmul, Mat};
 
 /// One layer's shape and its parameters, borrowed.
@@ -102,37 +102,9 @@ impl SegLayers<'_> {
         let Some(last) = self.deconvs.last() else {
             return err("no decoder transposed convs".into());
         };
-        for (i, l) in self.convs.iter().enumerate() {
-            if l.weight.len() != l.shape.weight_len() || l.bias.len() != l.shape.co {
-                return err(format!("conv{}: parameter lengths", i + 1));
-            }
-            if let Some(next) = self.convs.get(i + 1) {
-                if next.shape.in_len() != l.shape.out_len() {
-                    return err(format!("conv{} output does not feed conv{}", i + 1, i + 2));
-                }
-            }
-            if !l.shape.relu {
-                return err(format!("conv{} must have its ReLU", i + 1));
-            }
-        }
-        for (i, l) in self.deconvs.iter().enumerate() {
-            if l.weight.len() != l.shape.weight_len() || l.bias.len() != l.shape.g.c {
-                return err(format!("deconv{}: parameter lengths", i + 1));
-            }
-            if let Some(next) = self.deconvs.get(i + 1) {
-                if next.shape.in_len() != l.shape.out_len() {
-                    return err(format!(
-                        "deconv{} output does not feed deconv{}",
-                        i + 1,
-                        i + 2
-                    ));
-                }
-            }
-            let is_last = i + 1 == self.deconvs.len();
-            if l.shape.relu == is_last {
-                return err(format!("deconv{}: ReLU on all but the last", i + 1));
-            }
-        }
+        check_chain("conv", &self.convs, |_| true)?;
+        let n_dec = self.deconvs.len();
+        check_chain("deconv", &self.deconvs, |i| i + 1 < n_dec)?;
         for (name, d) in [("enc_fc", &self.enc_fc), ("dec_fc", &self.dec_fc)] {
             if d.weight.len() != d.inputs * d.outputs || d.bias.len() != d.outputs {
                 return err(format!("{name}: parameter lengths"));
@@ -147,6 +119,34 @@ impl SegLayers<'_> {
         let pixels = last.shape.g.h * last.shape.g.w;
         Ok((first.shape.in_len(), last.shape.g.c, pixels))
     }
+}
+
+/// Checks one chain of per-sample layers: parameter lengths, each output
+/// feeding the next, and the ReLU layer `i` must have (`relu(i)`).
+fn check_chain<S: SampleKernel>(
+    name: &str,
+    layers: &[Layer<'_, S>],
+    relu: impl Fn(usize) -> bool,
+) -> Result<(), ShapeError> {
+    for (i, l) in layers.iter().enumerate() {
+        let at = format!("{name}{}", i + 1);
+        if (l.weight.len(), l.bias.len()) != l.shape.param_lens() {
+            return Err(ShapeError(format!("{at}: parameter lengths")));
+        }
+        if let Some(next) = layers.get(i + 1) {
+            if next.shape.in_len() != l.shape.out_len() {
+                return Err(ShapeError(format!(
+                    "{at} output does not feed {name}{}",
+                    i + 2
+                )));
+            }
+        }
+        if l.shape.relu() != relu(i) {
+            let want = if relu(i) { "needs" } else { "must not have" };
+            return Err(ShapeError(format!("{at} {want} a ReLU")));
+        }
+    }
+    Ok(())
 }
 
 /// Loss and gradients of one batch: `x` `[B, C_in, H, W]` images, `targets`
@@ -181,10 +181,7 @@ pub fn seg_loss_and_grads(
     if class_weights.is_some_and(|w| w.len() != classes) {
         return Err(ShapeError(format!("class weights for {classes} classes")));
     }
-    let weight_sum: f64 = match class_weights {
-        None => targets.len() as f64,
-        Some(w) => targets.iter().map(|&t| f64::from(w[t as usize])).sum(),
-    };
+    let weight_sum = weight_sum(targets, class_weights);
     let scale = (1.0 / weight_sum) as f32;
 
     let (convs, deconvs) = (&net.convs, &net.deconvs);
@@ -269,12 +266,8 @@ pub fn seg_loss_and_grads(
     });
 
     // 6. Partials in range order; dW^T back to dW.
-    let mut nll = 0f64;
-    let mut dec_parts = Vec::with_capacity(decoded.len());
-    for (l, p) in decoded {
-        nll += l;
-        dec_parts.push(p);
-    }
+    let (nll, dec_parts): (Vec<f64>, Vec<Partials>) = decoded.into_iter().unzip();
+    let nll: f64 = nll.iter().sum();
     let conv_grads = encoder.reduce(encoded);
     let deconv_grads = decoder.reduce(dec_parts);
     Ok((
@@ -416,20 +409,13 @@ fn column_sums(m: &[f32], n: usize) -> Vec<f32> {
     s
 }
 
-/// `g = g * (y > 0)` in place (subnormals flushed, as the conv kernels do),
-/// and the column sums of the result (the bias gradient).
+/// `g = g * (y > 0)` in place ([`relu_grad`], as the conv kernels), and the
+/// column sums of the result (the bias gradient).
 fn relu_grad_columns(g: &mut [f32], y: &[f32], n: usize) -> Vec<f32> {
     for (gv, &yv) in g.iter_mut().zip(y) {
-        let keep = (yv > 0.0) & !is_subnormal_or_zero(*gv);
-        *gv = if keep { *gv } else { 0.0 };
+        *gv = relu_grad(*gv, yv);
     }
     column_sums(g, n)
-}
-
-fn add_into(acc: &mut [f32], v: &[f32]) {
-    for (a, &x) in acc.iter_mut().zip(v) {
-        *a += x;
-    }
 }
 
 /// Prefix sums `[0, a, a + b, ...]` of the lengths.

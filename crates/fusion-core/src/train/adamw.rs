@@ -182,25 +182,22 @@ struct UpdateOp(Update, Tensor);
 /// threads; variables below two pieces stay on the calling thread.
 const CHUNK: usize = 1 << 15;
 
-/// Runs `f` over matching chunks of `out` and the three inputs (each as long
-/// as `out`), in parallel when `out` is long enough. Element-wise work gives
-/// the same bits however it is split.
-fn par_chunks(
+/// Runs `f` over matching chunks of `out` and the inputs (each as long as
+/// `out`), in parallel when `out` is long enough. Element-wise work gives the
+/// same bits however it is split.
+fn par_chunks<const N: usize>(
     out: &mut [f32],
-    a: &[f32],
-    b: &[f32],
-    c: &[f32],
-    f: impl Fn(&mut [f32], &[f32], &[f32], &[f32]) + Sync,
+    inputs: [&[f32]; N],
+    f: impl Fn(&mut [f32], [&[f32]; N]) + Sync,
 ) {
     use rayon::prelude::*;
     if out.len() < 2 * CHUNK {
-        return f(out, a, b, c);
+        return f(out, inputs);
     }
-    out.par_chunks_mut(CHUNK)
-        .zip(a.par_chunks(CHUNK))
-        .zip(b.par_chunks(CHUNK))
-        .zip(c.par_chunks(CHUNK))
-        .for_each(|(((o, a), b), c)| f(o, a, b, c));
+    out.par_chunks_mut(CHUNK).enumerate().for_each(|(i, o)| {
+        let at = i * CHUNK..i * CHUNK + o.len();
+        f(o, inputs.map(|v| &v[at.clone()]))
+    });
 }
 
 crate::ops::simd::avx512_fn! {
@@ -248,8 +245,7 @@ impl candle_core::InplaceOp2 for MomentOp {
         let n = lm.shape().elem_count();
         let (rm, rg) = (dense(lm, n)?, dense(lg, n)?);
         let MomentOp(beta, beta_c, square) = *self;
-        let g = &g[rg];
-        par_chunks(&mut m[rm], g, g, g, |m, g, _, _| {
+        par_chunks(&mut m[rm], [&g[rg]], |m, [g]| {
             moment_chunk(m, g, beta, beta_c, square)
         });
         Ok(())
@@ -284,7 +280,7 @@ impl candle_core::InplaceOp3 for UpdateOp {
         };
         let n = lt.shape().elem_count();
         let (rt, rm, rv, rg) = (dense(lt, n)?, dense(lm, n)?, dense(lv, n)?, dense(lg, n)?);
-        par_chunks(&mut theta[rt], &m[rm], &v[rv], &g[rg], |t, m, v, g| {
+        par_chunks(&mut theta[rt], [&m[rm], &v[rv], &g[rg]], |t, [m, v, g]| {
             update_chunk(u, t, m, v, g)
         });
         Ok(())
