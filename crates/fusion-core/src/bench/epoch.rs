@@ -232,7 +232,7 @@ pub fn run(o: &EpochOptions) -> Result<EpochReport> {
     let (train_s, epoch_steps, timed_steps) = time_epoch(n, o.batch, o.steps, o.seed, |idx| {
         let x = images.rgb_batch(idx, &mut fbuf, &dev)?; // [B, 3, 128, 128]
         let y = images.label_batch(idx, &mut lbuf, &dev)?; // [B, 128, 128]
-        super::workloads::seg_step(&net, &mut opt, &x, &y)
+        Ok(opt.apply(net.train_loss(&x, &y, None)?)?)
     })?;
     drop(images);
     stages.push(StageEpoch {

@@ -13,7 +13,7 @@ use crate::models::{
     init_pytorch_default, DepthNet, DepthNetConfig, FusionConfig, FusionHead, SegNet, SegNetConfig,
 };
 use crate::ops::Kernels;
-use crate::train::{huber, pixel_cross_entropy_with, AdamW, AdamWConfig};
+use crate::train::{huber, AdamW, AdamWConfig};
 
 /// One measurement kind.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -125,7 +125,8 @@ pub fn train_step(stage: Stage, b: usize, seed: u64, kernels: Kernels) -> Result
             let x = uniform(&mut rng, &[b, 3, SIDE, SIDE], 0.0, 1.0)?;
             let t = class_ids(&mut rng, b)?;
             let mut opt = AdamW::from_varmap(&vm, opt_cfg)?;
-            Box::new(move || seg_step(&net, &mut opt, &x, &t))
+            // As seg-train: the fused step where it applies, else the graph.
+            Box::new(move || Ok(opt.apply(net.train_loss(&x, &t, None)?)?))
         }
         Stage::Fusion => {
             let (vm, head) = build(seed, |vb| FusionHead::new(&FusionConfig::default(), vb))?;
@@ -148,19 +149,6 @@ pub fn train_step(stage: Stage, b: usize, seed: u64, kernels: Kernels) -> Result
             })
         }
     })
-}
-
-/// One seg-train step as seg-train takes it: the fused kernel where it
-/// applies (`SegNet::fused_loss_and_grads`), else the graph. Returns the loss.
-pub(super) fn seg_step(net: &SegNet, opt: &mut AdamW, x: &Tensor, t: &Tensor) -> Result<f32> {
-    if let Some((loss, grads)) = net.fused_loss_and_grads(x, t, None)? {
-        opt.step(&grads)?;
-        return Ok(loss);
-    }
-    // [B, 3, 128, 128] -> [B, 8, 128, 128] vs [B, 128, 128] -> []
-    let loss = pixel_cross_entropy_with(&net.forward(x)?, t, None, net.kernels())?;
-    opt.backward_step(&loss)?;
-    Ok(loss.to_scalar::<f32>()?)
 }
 
 /// The three networks of the fusion step. The seg net and depth net are

@@ -41,7 +41,7 @@ use crate::ops::{
     conv2d_layer, conv_transpose2d_layer, detach_conv2d, detach_conv_transpose2d, detach_linear,
     Kernels,
 };
-use crate::train::GradientMap;
+use crate::train::{pixel_cross_entropy_with, BatchLoss, GradientMap};
 
 /// The conv geometry of every layer: kernel 4, stride 2, padding 1.
 const KERNEL: usize = 4;
@@ -286,6 +286,25 @@ impl SegNet {
 }
 
 impl SegNet {
+    /// The training loss of a batch (as [`Self::fused_loss_and_grads`]) with
+    /// what AdamW needs to step: the fused kernel's gradients where it
+    /// applies, else the loss's autograd graph. seg-train and the bench
+    /// both train through this.
+    pub fn train_loss(
+        &self,
+        x: &Tensor,
+        targets: &Tensor,
+        class_weights: Option<&Tensor>,
+    ) -> Result<BatchLoss> {
+        if let Some((loss, grads)) = self.fused_loss_and_grads(x, targets, class_weights)? {
+            return Ok(BatchLoss::Computed { loss, grads });
+        }
+        // [B, 3, 128, 128] -> [B, C, 128, 128] vs [B, 128, 128] -> []
+        let logits = self.forward(x)?;
+        let loss = pixel_cross_entropy_with(&logits, targets, class_weights, self.kernels)?;
+        Ok(BatchLoss::Graph(loss))
+    }
+
     /// The per-pixel cross-entropy of a training batch (`x [B, 3, 128, 128]`
     /// f32, `targets [B, 128, 128]` u8 or u32 class ids, optional `[C]` class
     /// weights) and its gradient for every weight, in one fused CPU kernel

@@ -75,18 +75,7 @@ impl Task for SegTask<'_> {
         let idx: Vec<usize> = batch.iter().map(|&p| self.train[p]).collect();
         let x = self.images.rgb_batch(&idx, &mut self.fbuf, &self.dev)?; // [B, 3, 128, 128]
         let y = self.images.label_batch(&idx, &mut self.lbuf, &self.dev)?; // [B, 128, 128]
-                                                                           // One fused kernel on the CPU (same loss and gradients as the graph below).
-        if let Some((loss, grads)) = self
-            .net
-            .fused_loss_and_grads(&x, &y, self.weights.as_ref())?
-        {
-            return Ok(BatchLoss::Computed { loss, grads });
-        }
-        let logits = self.net.forward(&x)?; // [B, C, 128, 128]
-        Ok(
-            pixel_cross_entropy_with(&logits, &y, self.weights.as_ref(), self.net.kernels())?
-                .into(),
-        )
+        Ok(self.net.train_loss(&x, &y, self.weights.as_ref())?)
     }
 
     fn validate(&mut self) -> Result<Validation> {

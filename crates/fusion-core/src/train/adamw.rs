@@ -69,6 +69,22 @@ impl Gradients for GradientMap {
     }
 }
 
+/// One training batch's loss, as a stage hands it to [`AdamW::apply`]
+/// (through [`super::epoch::Task::batch_loss`]).
+pub enum BatchLoss {
+    /// A scalar tensor with its autograd graph: the loop runs its backward.
+    Graph(Tensor),
+    /// The loss and the gradients, computed together by a fused kernel
+    /// (the seg net's step, [`crate::ops::seg_step`]).
+    Computed { loss: f32, grads: GradientMap },
+}
+
+impl From<Tensor> for BatchLoss {
+    fn from(loss: Tensor) -> Self {
+        Self::Graph(loss)
+    }
+}
+
 /// Optimiser settings (TOML `[optimiser]`); defaults are PyTorch's AdamW.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -429,6 +445,21 @@ impl AdamW {
             s.var.set(&next_theta)?;
         }
         Ok(())
+    }
+
+    /// One update from a batch's loss: its backward then [`AdamW::step`]
+    /// for a graph, the step alone for computed gradients. Returns the loss.
+    pub fn apply(&mut self, loss: BatchLoss) -> Result<f32> {
+        match loss {
+            BatchLoss::Graph(loss) => {
+                self.backward_step(&loss)?;
+                Ok(loss.to_scalar::<f32>()?)
+            }
+            BatchLoss::Computed { loss, grads } => {
+                self.step(&grads)?;
+                Ok(loss)
+            }
+        }
     }
 
     /// `loss.backward()` then [`AdamW::step`].

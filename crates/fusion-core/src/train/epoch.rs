@@ -26,12 +26,12 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use candle_core::Tensor;
 use candle_nn::VarMap;
 use fusion_sim::Rng;
 use serde::{Deserialize, Serialize};
 
-use super::adamw::{AdamW, GradientMap};
+use super::adamw::AdamW;
+pub use super::adamw::BatchLoss;
 use super::checkpoint::{save_checkpoint, save_weights, Checkpoint, TrainingState};
 use super::io::write_bytes_atomic;
 use super::progress::Progress;
@@ -118,21 +118,6 @@ pub struct Validation {
     pub metrics: serde_json::Map<String, serde_json::Value>,
     /// A short text for the epoch's log line (e.g. `mIoU 0.512`).
     pub log: String,
-}
-
-/// One training batch's loss, as the loop gets it from a [`Task`].
-pub enum BatchLoss {
-    /// A scalar tensor with its autograd graph: the loop runs its backward.
-    Graph(Tensor),
-    /// The loss and the gradients, computed together by a fused kernel
-    /// (the seg net's step, [`crate::ops::seg_step`]).
-    Computed { loss: f32, grads: GradientMap },
-}
-
-impl From<Tensor> for BatchLoss {
-    fn from(loss: Tensor) -> Self {
-        Self::Graph(loss)
-    }
 }
 
 /// A stage's side of the loop.
@@ -258,16 +243,7 @@ pub fn run(spec: LoopSpec<'_>, task: &mut dyn Task) -> Result<LoopOutcome> {
         let batch_bar = bars.batches(epoch, n_batches);
         let (mut loss_sum, mut seen) = (0f64, 0usize);
         for batch in order.chunks(cfg.batch_size) {
-            let l = match task.batch_loss(batch, &mut rng)? {
-                BatchLoss::Graph(loss) => {
-                    opt.backward_step(&loss)?;
-                    f64::from(loss.to_scalar::<f32>()?)
-                }
-                BatchLoss::Computed { loss, grads } => {
-                    opt.step(&grads)?;
-                    f64::from(loss)
-                }
-            };
+            let l = f64::from(opt.apply(task.batch_loss(batch, &mut rng)?)?);
             if !l.is_finite() {
                 return Err(Error::Compute(format!(
                     "{stage} epoch {epoch}: training loss is {l}; lower optimiser.lr?"

@@ -26,12 +26,12 @@ pub mod io;
 pub mod loss;
 pub mod progress;
 
-pub use adamw::{AdamW, AdamWConfig, AdamWState, GradientMap, Gradients};
+pub use adamw::{AdamW, AdamWConfig, AdamWState, BatchLoss, GradientMap, Gradients};
 pub use cache::{extract_features, FeatureCache, Row};
 pub use checkpoint::{
     load_checkpoint, load_weights_strict, save_checkpoint, save_weights, Checkpoint, TrainingState,
 };
-pub use epoch::{BatchLoss, LoopConfig, LoopHistory, Task, Validation};
+pub use epoch::{LoopConfig, LoopHistory, Task, Validation};
 pub use error::TrainError;
 pub use failure::{FailureConfig, FailureInjector, RgbFailureKind, SensorCondition};
 pub use images::{split_by_episode, split_for_training, DataLoad, Images, Source, Split, Wanted};
