@@ -331,10 +331,9 @@ impl SegNet {
             )
         }
         let targets = crate::train::loss::class_ids(targets)?;
-        let class_weights = match class_weights {
-            Some(w) => Some(w.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?),
-            None => None,
-        };
+        let class_weights = class_weights
+            .map(crate::train::loss::class_weight_values)
+            .transpose()?;
         // The parameters, in the order the layers are listed below.
         let mut params: Vec<&Tensor> = Vec::new();
         let convs = self.convs.iter().map(|l| (l.weight(), l.bias()));

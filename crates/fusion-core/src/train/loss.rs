@@ -45,6 +45,14 @@ pub fn class_ids(targets: &Tensor) -> Result<Vec<u32>> {
     }
 }
 
+/// A `[C]` class-weight tensor as f32 values.
+pub fn class_weight_values(weights: &Tensor) -> Result<Vec<f32>> {
+    weights
+        .to_dtype(DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()
+}
+
 /// [`pixel_cross_entropy`] with the kernels chosen: `Fused` is the one-pass
 /// custom op on f32 CPU logits (stock ops elsewhere), `Candle` always the
 /// stock ops (permute to `[N, C]`, `log_softmax`, gather).
@@ -89,10 +97,7 @@ pub fn pixel_cross_entropy_with(
             bail!("cross-entropy: class id {max} out of range for {c} classes")
         }
     }
-    let weights = match class_weights {
-        Some(wt) => Some(wt.to_dtype(DType::F32)?.to_vec1::<f32>()?),
-        None => None,
-    };
+    let weights = class_weights.map(class_weight_values).transpose()?;
     let with_grad = logits.track_op();
     logits
         .contiguous()?
