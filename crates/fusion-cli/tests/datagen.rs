@@ -296,6 +296,7 @@ fn bad_configs_fail_with_one_line_naming_file_and_field() {
         ("unknown-weather.toml", TINY.replace("\"MidRainSunset\"", "\"SunnyRain\""), "SunnyRain"),
         ("zero.toml", TINY.replace("episodes = 2\nframes_per_episode = 8", "episodes = 0\nframes_per_episode = 8"), "train.episodes"),
         ("negative.toml", TINY.replace("frames_per_episode = 70", "frames_per_episode = -70"), "test.frames_per_episode"),
+        ("no-junctions.toml", TINY.replace("[test]", "[test]\nroute_junctions = 0"), "test.route_junctions"),
         ("unknown-world.toml", format!("{TINY}[sim]\nworld = \"Town07\"\n"), "Town07"),
         ("unknown-expert.toml", format!("{TINY}[sim.expert]\nkind = \"human\"\n"), "human"),
         (

@@ -65,10 +65,19 @@ pub struct TestSetConfig {
     /// How far before the turn an episode starts, metres.
     #[serde(default = "default_lead_in")]
     pub lead_in_m: f64,
+    /// In the town: the recorded route goes on through at least this many
+    /// junctions after the start, for the closed loop (the recorded frames
+    /// stay `frames_per_episode`). Unused on the staircase, which has none.
+    #[serde(default = "default_route_junctions")]
+    pub route_junctions: u32,
 }
 
 fn default_lead_in() -> f64 {
     30.0
+}
+
+fn default_route_junctions() -> u32 {
+    3
 }
 
 impl DatagenConfig {
@@ -120,6 +129,12 @@ impl DatagenConfig {
             return Err(field(
                 "test.lead_in_m",
                 format!("must be in (0, 200] m, got {}", self.test.lead_in_m),
+            ));
+        }
+        if !(1..=20).contains(&self.test.route_junctions) {
+            return Err(field(
+                "test.route_junctions",
+                format!("must be in 1..=20, got {}", self.test.route_junctions),
             ));
         }
         if self.test.weathers.is_empty() {

@@ -193,6 +193,12 @@ impl EvalConfig {
                 format!("must be a distance >= 0 m, got {}", drive.exit_margin_m),
             ));
         }
+        if !(1..=20).contains(&drive.junctions) {
+            return Err(field(
+                "closed_loop.drive.junctions",
+                format!("must be in 1..=20, got {}", drive.junctions),
+            ));
+        }
         for (i, m) in self.models.iter().enumerate() {
             if m.weights.is_empty() {
                 return Err(field(
@@ -244,8 +250,12 @@ impl EvalConfig {
 pub struct DriveConfig {
     /// Step budget (10 Hz).
     pub max_steps: u32,
-    /// Distance past the end of the turn that completes the drive, metres.
+    /// Distance past the end of the turn (in a town: of the last junction
+    /// driven through) that completes the drive, metres.
     pub exit_margin_m: f64,
+    /// In a town: how many of the route's junctions after the start a drive
+    /// goes through (all the route has, if fewer). Unused on the staircase.
+    pub junctions: u32,
 }
 
 impl Default for DriveConfig {
@@ -253,6 +263,7 @@ impl Default for DriveConfig {
         DriveConfig {
             max_steps: 200,
             exit_margin_m: 15.0,
+            junctions: 3,
         }
     }
 }

@@ -1,16 +1,22 @@
 //! Closed-loop driving: a policy steers the simulator car from a test
-//! episode's recorded start, through its turn, and is scored the way the
+//! episode's recorded start, along its route, and is scored the way the
 //! paper's videos are judged, but measurably.
 //!
+//! On the staircase a drive is through the episode's turn; in a town it
+//! goes through the route's next `junctions` junctions (each exit drawn at
+//! random when the data were recorded, as CARLA's autopilot picks them).
 //! A drive succeeds when the car gets `exit_margin_m` past the end of the
-//! turn within the step budget without its centre ever leaving its lane,
-//! without a side of the car ever touching a curb and without a collision.
-//! In the town the turn may be at a junction whose exit the route chose at
-//! random: the model, never told the route, must guess it. The model only
-//! steers; speed and braking (for road users and red lights) are the
-//! simulator's longitudinal controller, as in the paper.
+//! last of them within the step budget without its centre ever leaving its
+//! lane, without a side of the car ever touching a curb and without a
+//! collision. The model, never told the route, must guess each exit: when it
+//! leaves a junction by another legal exit the drive counts a **wrong exit**
+//! (not a crash) and ends there, since the route's goal, its lane status,
+//! traffic and lights all lie along the route. The model only steers; speed
+//! and braking (for road users and red lights) are the simulator's
+//! longitudinal controller, as in the paper.
 
-use fusion_sim::track::Turn;
+use fusion_sim::town::RouteJunction;
+use fusion_sim::track::{Track, Turn};
 use fusion_sim::traffic::UserKind;
 use fusion_sim::{Frame, SimConfig, Simulator, Weather};
 use serde::{Deserialize, Serialize};
@@ -23,10 +29,20 @@ pub use crate::config::eval::DriveConfig;
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DriveResult {
     pub turn: Option<Turn>,
-    /// Through the turn, in lane, never on a curb, no collision.
+    /// To the goal, in lane, never on a curb, no collision.
     pub success: bool,
-    /// Reached the exit point (in lane or not).
+    /// Reached the goal (in lane or not).
     pub completed: bool,
+    /// Left a junction by a legal exit other than the route's (the drive
+    /// ended there; not counted as a lane departure or a crash).
+    #[serde(default)]
+    pub wrong_exit: bool,
+    /// Junctions of the route the drive had to go through, and those it
+    /// left by the route's exit.
+    #[serde(default)]
+    pub junctions: u32,
+    #[serde(default)]
+    pub junctions_passed: u32,
     /// Number of times the car's centre left its lane (entries into departure).
     pub lane_departures: u32,
     /// Number of times a side of the car went over a curb.
@@ -48,6 +64,112 @@ pub struct DriveResult {
     pub trajectory: Vec<[f64; 2]>,
 }
 
+/// The side of an axis-aligned junction square (half size `half`, in the
+/// town's +x, +y, -x, -y order) that `p` lies beyond, if it lies outside.
+fn side_outside(centre: [f64; 2], half: f64, p: [f64; 2]) -> Option<usize> {
+    let (dx, dy) = (p[0] - centre[0], p[1] - centre[1]);
+    if dx.abs().max(dy.abs()) <= half {
+        return None;
+    }
+    Some(match (dx.abs() >= dy.abs(), dx >= 0.0, dy >= 0.0) {
+        (true, true, _) => 0,
+        (false, _, true) => 1,
+        (true, false, _) => 2,
+        (false, _, false) => 3,
+    })
+}
+
+const SIDES: [[f64; 2]; 4] = [[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]];
+
+/// How the car left a junction of its route.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Leaving {
+    /// By the route's exit.
+    Route,
+    /// By a street the route did not take (not back the way it came).
+    WrongExit,
+    /// Back out of its entry or over a closed side (onto the curb).
+    Elsewhere,
+}
+
+/// Tracks the car through the junctions of its route.
+struct JunctionWatch {
+    junctions: Vec<RouteJunction>,
+    half: f64,
+    /// Index of the next junction the car must go through.
+    next: usize,
+    inside: bool,
+    /// Lane departures and curb contacts (against the route) while inside:
+    /// counted when the car leaves by the route's exit, dropped on a wrong
+    /// exit (the route's lane is not the road the car took).
+    held_departures: u32,
+    held_curbs: u32,
+    /// A corner of the car was off the town's carriageway while inside: a
+    /// curb contact whichever way it leaves.
+    touched_curb: bool,
+}
+
+/// How far before a junction's mouth its zone starts, metres: where CARLA's
+/// route planner hands the controller the junction's exit (the autopilot's
+/// trigger position, docs/simulator.md). A model that starts a turn there
+/// is taking an exit, not yet leaving its lane.
+const ZONE_MARGIN_M: f64 = 5.0;
+
+impl JunctionWatch {
+    /// Half size of the square around a junction within which the car is
+    /// taking one of its exits.
+    fn zone(&self) -> f64 {
+        self.half + ZONE_MARGIN_M
+    }
+
+    fn side_of(&self, track: &Track, j: &RouteJunction, s: f64) -> Option<usize> {
+        // A point on the route just outside the square, at arc length s.
+        let (p, _) = track.point_at(s, 0.0);
+        side_outside(j.centre, self.half - 0.5, p)
+    }
+
+    /// How the car at `p` leaves junction `j`, given the town's streets.
+    fn leaving(&self, sim: &Simulator, j: &RouteJunction, p: [f64; 2]) -> Leaving {
+        let track = sim.track();
+        let Some(side) = side_outside(j.centre, self.zone(), p) else {
+            return Leaving::Elsewhere;
+        };
+        let exit = self.side_of(track, j, j.s_exit + 1.0);
+        let entry = self.side_of(track, j, j.s_entry - 1.0);
+        if Some(side) == exit {
+            return Leaving::Route;
+        }
+        let street_there = sim.world().town.as_ref().is_some_and(|town| {
+            let d = SIDES[side];
+            let probe = [
+                j.centre[0] + d[0] * (self.zone() + 3.0),
+                j.centre[1] + d[1] * (self.zone() + 3.0),
+            ];
+            town.on_road(probe)
+        });
+        if Some(side) != entry && street_there {
+            Leaving::WrongExit
+        } else {
+            Leaving::Elsewhere
+        }
+    }
+}
+
+/// The car's footprint corners are all on the town's carriageway.
+fn on_town_road(sim: &Simulator) -> bool {
+    let Some(town) = sim.world().town.as_ref() else {
+        return true;
+    };
+    let f = sim.footprint();
+    let (sy, cy) = f.yaw.sin_cos();
+    [[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]]
+        .iter()
+        .all(|[a, b]| {
+            let (u, v) = (a * f.half[0], b * f.half[1]);
+            town.on_road([f.centre[0] + u * cy - v * sy, f.centre[1] + u * sy + v * cy])
+        })
+}
+
 /// Drives `policy` (frame -> normalised steer) from `scenario`'s start in `weather`.
 pub fn drive(
     sim_cfg: &SimConfig,
@@ -57,21 +179,36 @@ pub fn drive(
     mut policy: impl FnMut(&Frame) -> f64,
 ) -> DriveResult {
     let mut sim = Simulator::new(sim_cfg.clone(), weather, scenario.start);
-    let exit_s = match scenario.turn_start_s {
-        Some(turn_s) => {
-            let track = sim.track();
-            let seg = &track.segments[track.segment_index_at(turn_s + 0.1)];
-            seg.end_s() + cfg.exit_margin_m
+    let start_s = scenario.start.start_s;
+    let ahead: Vec<RouteJunction> = sim
+        .world()
+        .junctions
+        .iter()
+        .filter(|j| j.s_entry >= start_s)
+        .take(cfg.junctions as usize)
+        .copied()
+        .collect();
+    let turn_end = scenario.turn_start_s.map(|turn_s| {
+        let track = sim.track();
+        track.segments[track.segment_index_at(turn_s + 0.1)].end_s()
+    });
+    let last_junction = ahead.last().map(|j| j.s_exit);
+    let goal_s = match (turn_end, last_junction) {
+        (None, None) => {
+            start_s + cfg.max_steps as f64 * sim_cfg.vehicle.cruise_speed * sim_cfg.vehicle.dt_s
         }
-        None => {
-            scenario.start.start_s
-                + cfg.max_steps as f64 * sim_cfg.vehicle.cruise_speed * sim_cfg.vehicle.dt_s
+        (a, b) => {
+            let end = a.unwrap_or(0.0).max(b.unwrap_or(0.0)) + cfg.exit_margin_m;
+            end.min(sim.track().length() - 1.0)
         }
     };
     let mut result = DriveResult {
         turn: scenario.turn,
         success: false,
         completed: false,
+        wrong_exit: false,
+        junctions: ahead.len() as u32,
+        junctions_passed: 0,
         lane_departures: 0,
         curb_contacts: 0,
         vehicle_collisions: 0,
@@ -82,6 +219,15 @@ pub fn drive(
         steps: 0,
         trajectory: Vec::new(),
     };
+    let mut watch = JunctionWatch {
+        junctions: ahead,
+        half: sim_cfg.town.junction_half_size(&sim_cfg.track),
+        next: 0,
+        inside: false,
+        held_departures: 0,
+        held_curbs: 0,
+        touched_curb: false,
+    };
     let (mut was_departed, mut was_on_curb) = (false, false);
     let mut was_touching = None;
     let mut lateral_sum = 0.0;
@@ -89,15 +235,45 @@ pub fn drive(
         let steer = policy(sim.observe());
         let report = sim.step(if steer.is_finite() { steer } else { 0.0 });
         let lane = report.lane;
+        let p = [sim.car().x, sim.car().y];
         result.steps += 1;
-        result.trajectory.push([sim.car().x, sim.car().y]);
+        result.trajectory.push(p);
+        let junction = watch.junctions.get(watch.next).copied();
+        let in_square = junction.is_some_and(|j| side_outside(j.centre, watch.zone(), p).is_none());
+        let mut leaving = None;
+        match (watch.inside, in_square, junction) {
+            (false, true, _) => watch.inside = true,
+            (true, false, Some(j)) => leaving = Some(watch.leaving(&sim, &j, p)),
+            _ => {}
+        }
+        let (departures, curbs) = if watch.inside {
+            (&mut watch.held_departures, &mut watch.held_curbs)
+        } else {
+            (&mut result.lane_departures, &mut result.curb_contacts)
+        };
         if lane.lane_departure && !was_departed {
-            result.lane_departures += 1;
+            *departures += 1;
         }
         if lane.curb_contact && !was_on_curb {
-            result.curb_contacts += 1;
+            *curbs += 1;
+        }
+        if watch.inside && !on_town_road(&sim) {
+            watch.touched_curb = true;
         }
         (was_departed, was_on_curb) = (lane.lane_departure, lane.curb_contact);
+        if let Some(how) = leaving {
+            if how == Leaving::WrongExit {
+                result.wrong_exit = true;
+                result.curb_contacts += watch.touched_curb as u32;
+            } else {
+                result.lane_departures += watch.held_departures;
+                result.curb_contacts += watch.held_curbs;
+                result.junctions_passed += (how == Leaving::Route) as u32;
+            }
+            watch.inside = false;
+            watch.next += 1;
+            (watch.held_departures, watch.held_curbs, watch.touched_curb) = (0, 0, false);
+        }
         if report.collision.is_some() && report.collision != was_touching {
             match report.collision {
                 Some(UserKind::Vehicle) => result.vehicle_collisions += 1,
@@ -108,18 +284,21 @@ pub fn drive(
         was_touching = report.collision;
         result.red_light_violations += report.ran_red_light as u32;
         let offset = if lane.lateral_offset_m.is_finite() {
-            lane.lateral_offset_m.abs()
+            lane.lateral_offset_m.abs().min(10.0)
         } else {
             10.0
         };
         lateral_sum += offset;
         result.max_abs_lateral_m = result.max_abs_lateral_m.max(offset);
-        if lane.s >= exit_s {
+        if result.wrong_exit {
+            break;
+        }
+        if lane.s >= goal_s && !watch.inside {
             result.completed = true;
             break;
         }
-        // Far off the road: the drive is over.
-        if offset > 8.0 || report.end_of_road {
+        // Far off the road (a junction square bounds the car itself): over.
+        if (offset > 8.0 && !watch.inside) || report.end_of_road {
             break;
         }
     }
@@ -139,6 +318,14 @@ pub struct DriveSummary {
     pub success_rate: f64,
     /// Drives that got through the turn at all (possibly out of lane or over a curb).
     pub completions: usize,
+    /// Drives that ended at a wrong (legal) exit.
+    #[serde(default)]
+    pub wrong_exits: usize,
+    /// Junctions the drives had to go through, and went through by the route's exit.
+    #[serde(default)]
+    pub junctions: u32,
+    #[serde(default)]
+    pub junctions_passed: u32,
     pub lane_departures: u32,
     pub curb_contacts: u32,
     #[serde(default)]
@@ -162,6 +349,9 @@ pub fn summarise(results: &[DriveResult]) -> DriveSummary {
             successes as f64 / n as f64
         },
         completions: results.iter().filter(|r| r.completed).count(),
+        wrong_exits: results.iter().filter(|r| r.wrong_exit).count(),
+        junctions: results.iter().map(|r| r.junctions).sum(),
+        junctions_passed: results.iter().map(|r| r.junctions_passed).sum(),
         lane_departures: results.iter().map(|r| r.lane_departures).sum(),
         curb_contacts: results.iter().map(|r| r.curb_contacts).sum(),
         vehicle_collisions: results.iter().map(|r| r.vehicle_collisions).sum(),
@@ -264,21 +454,124 @@ mod tests {
             traffic_lights: true,
         });
         let drive_cfg = DriveConfig {
-            max_steps: 400,
+            max_steps: 1500,
             ..DriveConfig::default()
         };
         for want in [Turn::Left, Turn::Right] {
             let scenario = turn_scenario_in(&cfg, want);
             let mut sim = Simulator::new(cfg.clone(), Weather::ClearNoon, scenario.start);
-            let r = drive(&cfg, Weather::ClearNoon, &scenario, &drive_cfg, |_| {
+            let mut r = drive(&cfg, Weather::ClearNoon, &scenario, &drive_cfg, |_| {
                 let s = sim.expert_steer();
                 sim.step(s);
                 s
             });
+            r.trajectory.clear();
             assert!(r.success, "{want:?}: {r:?}");
+            // Several junctions, each left by the route's exit.
+            assert_eq!(r.junctions, 3, "{want:?}: {r:?}");
+            assert_eq!(r.junctions_passed, 3, "{want:?}: {r:?}");
+            assert!(!r.wrong_exit);
             assert_eq!(r.vehicle_collisions + r.pedestrian_collisions, 0);
             assert_eq!(r.red_light_violations, 0);
         }
+    }
+
+    /// A policy that follows the route but leaves its first junction by
+    /// another street: a wrong exit, which ends the drive and is neither a
+    /// lane departure nor a curb contact nor a success.
+    #[test]
+    fn a_legal_exit_other_than_the_routes_is_a_wrong_exit() {
+        let cfg = town(fusion_sim::traffic::TrafficConfig::default());
+        let half = cfg.town.junction_half_size(&cfg.track);
+        let mut checked = 0;
+        for seed in 0..40u64 {
+            let scenario = EpisodeScenario {
+                start: Scenario {
+                    world_seed: seed,
+                    track_length_m: 600.0,
+                    start_s: 20.0,
+                    start_offset_m: 0.0,
+                    start_speed: 7.0,
+                },
+                turn: None,
+                turn_start_s: None,
+            };
+            let mut sim = Simulator::new(cfg.clone(), Weather::ClearNoon, scenario.start);
+            let Some(j) = sim
+                .world()
+                .junctions
+                .iter()
+                .find(|j| j.s_entry > 40.0)
+                .copied()
+            else {
+                continue;
+            };
+            // A street of the junction that is neither the route's way in nor its way out.
+            let watch = JunctionWatch {
+                junctions: vec![j],
+                half,
+                next: 0,
+                inside: false,
+                held_departures: 0,
+                held_curbs: 0,
+                touched_curb: false,
+            };
+            let entry = watch.side_of(sim.track(), &j, j.s_entry - 1.0);
+            let exit = watch.side_of(sim.track(), &j, j.s_exit + 1.0);
+            let town = sim.world().town.clone().expect("a town");
+            let Some(side) = (0..4).find(|&k| {
+                let d = SIDES[k];
+                Some(k) != entry
+                    && Some(k) != exit
+                    && town.on_road([
+                        j.centre[0] + d[0] * (half + 8.0),
+                        j.centre[1] + d[1] * (half + 8.0),
+                    ])
+            }) else {
+                continue;
+            };
+            // Aim for the right lane of that street, 15 m out, once near the junction.
+            let d = SIDES[side];
+            let target = [
+                j.centre[0] + d[0] * (half + 15.0) - d[1] * 1.75,
+                j.centre[1] + d[1] * (half + 15.0) + d[0] * 1.75,
+            ];
+            let mut r = drive(
+                &cfg,
+                Weather::ClearNoon,
+                &scenario,
+                &DriveConfig {
+                    max_steps: 600,
+                    ..DriveConfig::default()
+                },
+                |_| {
+                    let car = *sim.car();
+                    let near = (car.x - j.centre[0]).hypot(car.y - j.centre[1]) < half + 4.0;
+                    let s = if near {
+                        let want = (target[1] - car.y).atan2(target[0] - car.x);
+                        let err = (want - car.yaw + std::f64::consts::PI)
+                            .rem_euclid(std::f64::consts::TAU)
+                            - std::f64::consts::PI;
+                        (err.to_degrees() / cfg.vehicle.max_steer_deg).clamp(-1.0, 1.0)
+                    } else {
+                        sim.expert_steer()
+                    };
+                    sim.step(s);
+                    s
+                },
+            );
+            r.trajectory.clear();
+            assert!(r.wrong_exit, "seed {seed}: {r:?}");
+            assert!(!r.completed && !r.success, "seed {seed}: {r:?}");
+            assert_eq!(r.junctions_passed, 0, "seed {seed}: {r:?}");
+            assert_eq!(r.lane_departures, 0, "seed {seed}: {r:?}");
+            assert_eq!(summarise(&[r.clone(), r]).wrong_exits, 2);
+            checked += 1;
+            if checked == 3 {
+                return;
+            }
+        }
+        panic!("only {checked} junctions with a street the route does not take");
     }
 
     /// A policy that swerves onto a crowded sidewalk hits pedestrians; the

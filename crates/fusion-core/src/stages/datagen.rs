@@ -16,9 +16,10 @@ use fusion_sim::expert::{ExpertKind, NoiseConfig};
 use fusion_sim::labels::{self, LabelStats};
 use fusion_sim::render::{Renderer, ViewPose};
 use fusion_sim::sim::expert_labels;
-use fusion_sim::sim::turn_starts;
+use fusion_sim::sim::{route_of, turn_starts};
 use fusion_sim::track::Turn;
 use fusion_sim::weather::Atmosphere;
+use fusion_sim::WorldKind;
 use fusion_sim::{record_expert, Frame, Record, Rng, Scenario, Simulator, Weather};
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
@@ -123,6 +124,9 @@ fn plan_test_episodes(cfg: &DatagenConfig) -> Vec<EpisodePlan> {
                     .find(|&(s, dir)| dir == want && s >= t.lead_in_m + 5.0);
                 if let Some((turn_s, _)) = turn {
                     let start_s = turn_s - t.lead_in_m;
+                    let Some(length) = test_route_length(cfg, world_seed, start_s, length) else {
+                        continue;
+                    };
                     let start = Scenario {
                         world_seed,
                         track_length_m: length,
@@ -145,6 +149,48 @@ fn plan_test_episodes(cfg: &DatagenConfig) -> Vec<EpisodePlan> {
             }
         })
         .collect()
+}
+
+/// Road past the last junction a test route must pass, metres: room for
+/// the closed loop's exit margin on the street beyond (a design choice).
+const ROUTE_TAIL_M: f64 = 40.0;
+
+/// The route length of a test drive starting at `start_s` in the world of
+/// `world_seed`: on the staircase `search_length` (what the turn was found
+/// in); in the town long enough for the recorded frames and for
+/// `test.route_junctions` junctions after the start, plus [`ROUTE_TAIL_M`].
+/// None when the town's routes never reach that many (redraw the town).
+fn test_route_length(
+    cfg: &DatagenConfig,
+    world_seed: u64,
+    start_s: f64,
+    search_length: f64,
+) -> Option<f64> {
+    if cfg.sim.world == WorldKind::Staircase {
+        return Some(search_length);
+    }
+    let wanted = cfg.test.route_junctions as usize;
+    // The recorded frames and the turn they were placed before.
+    let frames_end =
+        start_s + drive_length(cfg, cfg.test.frames_per_episode).max(cfg.test.lead_in_m);
+    // A route of a longer length begins with the route of a shorter one
+    // (the same exits are drawn in the same order), so growing the length
+    // keeps the turn the episode was placed before.
+    let mut length = search_length;
+    while length < 20_000.0 {
+        let route = route_of(&cfg.sim, world_seed, length);
+        let last_exit = route
+            .junctions
+            .iter()
+            .filter(|j| j.s_entry >= start_s)
+            .nth(wanted - 1)
+            .map(|j| j.s_exit);
+        if let Some(exit) = last_exit {
+            return Some(frames_end.max(exit) + ROUTE_TAIL_M);
+        }
+        length *= 2.0;
+    }
+    None
 }
 
 /// Every dataset `cfg` asks for, in writing order.
@@ -585,4 +631,67 @@ pub fn verify(path: &Path) -> Result<VerifyReport> {
         frames: samples.len() as u64,
         weather: dataset.info().spec.weather,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    /// The quick profile's datagen config.
+    fn quick() -> DatagenConfig {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/quick/datagen.toml");
+        DatagenConfig::load(path).unwrap()
+    }
+
+    /// Test routes go on through `test.route_junctions` junctions after the
+    /// start, each left by a legal exit, along a continuous road; the
+    /// recorded frames per episode and the turn the episode starts before
+    /// stay what they were.
+    #[test]
+    fn test_routes_pass_several_junctions_by_legal_exits() {
+        let mut cfg = quick();
+        cfg.test.episodes = 4;
+        let wanted = cfg.test.route_junctions as usize;
+        assert!(wanted >= 3, "the quick profile drives several junctions");
+        for ep in plan_test_episodes(&cfg) {
+            assert_eq!(ep.frames, cfg.test.frames_per_episode);
+            let sc = ep.scenario.start;
+            let route = route_of(&cfg.sim, sc.world_seed, sc.track_length_m);
+            let ahead: Vec<_> = route
+                .junctions
+                .iter()
+                .filter(|j| j.s_entry >= sc.start_s)
+                .collect();
+            assert!(
+                ahead.len() >= wanted,
+                "{}: {} junctions",
+                ep.id,
+                ahead.len()
+            );
+            let town = fusion_sim::sim::build_world(&cfg.sim, sc.world_seed, sc.track_length_m)
+                .town
+                .expect("a town");
+            for j in &ahead {
+                assert!(j.legal_exits == 2 || j.legal_exits == 3);
+                // The route leaves by a street of the town (a legal exit).
+                for s in [j.s_exit + 2.0, j.s_exit + 8.0] {
+                    let (p, _) = route.track.point_at(s, cfg.sim.track.right_lane_offset());
+                    assert!(town.on_road(p), "{}: off road past a junction", ep.id);
+                }
+            }
+            for pair in route.track.segments.windows(2) {
+                assert!((pair[0].end_s() - pair[1].s0).abs() < 1e-9);
+                let (end, _) = pair[0].pose_at(pair[0].length);
+                assert!((end[0] - pair[1].start[0]).hypot(end[1] - pair[1].start[1]) < 1e-9);
+            }
+            // The turn the episode was placed before is still where it was.
+            let turn_s = ep.scenario.turn_start_s.expect("a turn");
+            let turns = route.track.turns();
+            assert!(turns
+                .iter()
+                .any(|&(s, t)| s == turn_s && Some(t) == ep.scenario.turn));
+            assert!(route.track.length() >= sc.start_s + drive_length(&cfg, ep.frames));
+        }
+    }
 }
