@@ -64,18 +64,51 @@ pub fn write_report(
     out: &Path,
     reporter: &Reporter,
 ) -> Result<(Report, u64, f64)> {
-    let Evaluation {
-        cfg,
-        config_path,
-        remap,
-        producers: p,
-        heads,
-        sets,
-    } = *ev;
+    let cfg = ev.cfg;
     let mut notes = Vec::new();
+    let preds = open_loop(ev, out)?;
+    let main = cfg
+        .models
+        .iter()
+        .position(|m| m.name == cfg.main_model)
+        .expect("validated");
+    let huber_table = paper_table(ev, main, &preds);
+    let segmentation = segmentation_quality(ev, out)?;
+    let traces = match &cfg.traces_model {
+        None => {
+            notes.push("no traces_model configured: multiplier traces skipped".into());
+            None
+        }
+        Some(name) => multiplier_traces(cfg, name, ev.heads, ev.sets, &preds, out, &mut notes)?,
+    };
+    let started = Instant::now();
+    let (closed_loop, steps) = closed_loop(ev, main, out, reporter, &mut notes)?;
+    let closed_loop_s = started.elapsed().as_secs_f64();
+    let ablation = ablation(ev, &preds)?;
+    let catalogue = failure_catalogue(cfg, ev.producers, ev.heads, ev.sets, out, &mut notes)?;
 
-    // -------- open loop: every head, seed, test set and sensor configuration.
-    // (model name, seed, weather, sensors) -> predictions
+    let report = Report {
+        generator: format!("evaluate {}", env!("CARGO_PKG_VERSION")),
+        config_file: ev.config_path.display().to_string(),
+        inputs: inputs(ev),
+        huber: huber_table,
+        segmentation,
+        traces,
+        closed_loop,
+        ablation,
+        catalogue,
+        notes,
+    };
+    let json = serde_json::to_string_pretty(&report)
+        .map_err(|e| Error::Compute(format!("report to JSON: {e}")))?;
+    crate::data::io::write_bytes_atomic(&out.join("report.json"), json.as_bytes())?;
+    crate::data::io::write_bytes_atomic(&out.join("report.md"), report.to_markdown().as_bytes())?;
+    Ok((report, steps, closed_loop_s))
+}
+
+/// Open loop: every head, seed, test set and sensor configuration, keyed
+/// (model entry, seed, test set, sensors); also written as `predictions.csv`.
+fn open_loop(ev: &Evaluation<'_>, out: &Path) -> Result<Predictions> {
     let mut preds: Predictions = BTreeMap::new();
     let mut csv = Table::new(
         "predictions.csv",
@@ -93,11 +126,11 @@ pub fn write_report(
             "m_e",
         ],
     )?;
-    for h in heads {
-        let entry = &cfg.models[h.entry];
-        for (si, set) in sets.iter().enumerate() {
+    for h in ev.heads {
+        let entry = &ev.cfg.models[h.entry];
+        for (si, set) in ev.sets.iter().enumerate() {
             let t = targets(set);
-            for &sensors in &cfg.sensors {
+            for &sensors in &ev.cfg.sensors {
                 let (steer, mult) = predict(&h.head, set, sensors)?;
                 check_finite(&steer, &h.path, set, sensors)?;
                 for (i, (&target, &pred)) in t.iter().zip(&steer).enumerate() {
@@ -125,21 +158,21 @@ pub fn write_report(
         }
     }
     csv.write(out)?;
+    Ok(preds)
+}
 
-    // -------- the paper's table: the main model's first seed.
-    let main = cfg
-        .models
-        .iter()
-        .position(|m| m.name == cfg.main_model)
-        .expect("validated");
-    let main_seed = heads
+/// The paper's table: the main model's first seed, the best cell of each
+/// weather marked.
+fn paper_table(ev: &Evaluation<'_>, main: usize, preds: &Predictions) -> HuberTable {
+    let main_seed = ev
+        .heads
         .iter()
         .find(|h| h.entry == main)
         .map(|h| h.seed)
         .expect("main model loaded");
     let mut cells = Vec::new();
-    for &sensors in &cfg.sensors {
-        for (si, set) in sets.iter().enumerate() {
+    for &sensors in &ev.cfg.sensors {
+        for (si, set) in ev.sets.iter().enumerate() {
             let (steer, _) = &preds[&(main, main_seed, si, sensors)];
             cells.push(HuberCell {
                 sensors: sensors.name().into(),
@@ -151,7 +184,7 @@ pub fn write_report(
             });
         }
     }
-    for set in sets {
+    for set in ev.sets {
         let w = weather_name(set);
         let best = cells
             .iter()
@@ -162,23 +195,28 @@ pub fn write_report(
             c.best = c.huber_e3 == best;
         }
     }
-    let huber_table = HuberTable {
-        model: cfg.main_model.clone(),
+    HuberTable {
+        model: ev.cfg.main_model.clone(),
         cells,
-    };
+    }
+}
 
-    // -------- segmentation quality and the reconstruction figure.
+/// Segmentation quality per test set, and the reconstruction figure (RGB,
+/// ground truth and the decoder's guess for a few evenly spaced frames).
+fn segmentation_quality(ev: &Evaluation<'_>, out: &Path) -> Result<Vec<SegQuality>> {
+    let remap = ev.remap;
     let colours = class_colours(remap);
     let mut segmentation = Vec::new();
     let mut figure_rows = Vec::new();
-    for set in sets {
+    for set in ev.sets {
         let n = set.images.n;
-        let k = cfg.reconstruction_samples.min(n);
+        let k = ev.cfg.reconstruction_samples.min(n);
         let keep: Vec<usize> = (0..k)
             .map(|j| (j * n) / k.max(1) + n / (2 * k.max(1)))
             .map(|i| i.min(n - 1))
             .collect();
-        let (confusion, kept) = segment_set(p, set, remap.class_count(), cfg.batch, &keep)?;
+        let (confusion, kept) =
+            segment_set(ev.producers, set, remap.class_count(), ev.cfg.batch, &keep)?;
         let iou = confusion.iou();
         segmentation.push(SegQuality {
             weather: weather_name(set),
@@ -212,86 +250,92 @@ pub fn write_report(
         }
         figure_rows.extend([rgb_row, truth_row, recon_row]);
     }
-    let side = sets[0].images.side as u32;
+    let side = ev.sets[0].images.side as u32;
     plots::image_grid(&out.join("reconstruction.png"), &figure_rows, side, side, 2)?;
+    Ok(segmentation)
+}
 
-    // -------- multiplier traces through a left turn.
-    let traces = match &cfg.traces_model {
-        None => {
-            notes.push("no traces_model configured: multiplier traces skipped".into());
-            None
-        }
-        Some(name) => multiplier_traces(cfg, name, heads, sets, &preds, out, &mut notes)?,
-    };
-
-    // -------- closed loop.
-    let started = Instant::now();
+/// The closed loop: the paper's nine videos, each driven over the test
+/// set's recorded scenarios; returns the cases and the steps driven.
+fn closed_loop(
+    ev: &Evaluation<'_>,
+    main: usize,
+    out: &Path,
+    reporter: &Reporter,
+    notes: &mut Vec<String>,
+) -> Result<(Vec<ClosedLoopCase>, u64)> {
+    let cfg = ev.cfg;
     let mut steps = 0u64;
-    let mut closed_loop = Vec::new();
-    if cfg.closed_loop.enabled {
-        let cases = closed_loop_cases(cfg, main, heads);
-        for (video, entry, weather, sensors) in cases {
-            let Some(set) = sets.iter().find(|s| s.weather == weather) else {
-                continue;
-            };
-            let Some(sim) = sim_config(&set.dataset) else {
-                notes.push(format!(
-                    "{}: not recorded by the built-in simulator: no closed loop",
-                    set.path.display()
-                ));
-                break;
-            };
-            let head = heads
-                .iter()
-                .find(|h| h.entry == entry)
-                .expect("case models are loaded");
-            let n_eps = cfg
-                .closed_loop
-                .episodes
-                .unwrap_or(usize::MAX)
-                .min(set.dataset.episodes().len());
-            let results: Vec<DriveResult> = (0..n_eps)
-                .into_par_iter()
-                .map(|e| {
-                    let sc = set.dataset.info().episodes[e].scenario.clone();
-                    sc.map(|sc| drive_model(&sim, weather, &sc, cfg, p, &head.head, sensors))
-                })
-                .collect::<Option<Vec<_>>>()
-                .unwrap_or_default();
-            steps += results.iter().map(|r| r.steps as u64).sum::<u64>();
-            let summary = summarise(&results);
-            reporter.progress(format!(
-                "evaluate: closed loop {video}: {} {weather} {}: {}/{} turns",
-                cfg.models[entry].name,
-                sensors.name(),
-                summary.successes,
-                summary.drives
-            ));
-            trajectory_figure(
-                &out.join(format!("trajectories-{video}.png")),
-                set,
-                &sim,
-                &results,
-                video,
-                &cfg.models[entry].name,
-                sensors,
-            )?;
-            closed_loop.push(ClosedLoopCase {
-                video,
-                model: cfg.models[entry].name.clone(),
-                weather: weather.name().into(),
-                sensors: sensors.name().into(),
-                summary,
-                paper: VIDEO_NOTES[(video - 1) as usize].into(),
-            });
-        }
+    let mut cases_out = Vec::new();
+    if !cfg.closed_loop.enabled {
+        return Ok((cases_out, steps));
     }
-    let closed_loop_s = started.elapsed().as_secs_f64();
+    for (video, entry, weather, sensors) in closed_loop_cases(cfg, main, ev.heads) {
+        let Some(set) = ev.sets.iter().find(|s| s.weather == weather) else {
+            continue;
+        };
+        let Some(sim) = sim_config(&set.dataset) else {
+            notes.push(format!(
+                "{}: not recorded by the built-in simulator: no closed loop",
+                set.path.display()
+            ));
+            break;
+        };
+        let head = ev
+            .heads
+            .iter()
+            .find(|h| h.entry == entry)
+            .expect("case models are loaded");
+        let n_eps = cfg
+            .closed_loop
+            .episodes
+            .unwrap_or(usize::MAX)
+            .min(set.dataset.episodes().len());
+        let results: Vec<DriveResult> = (0..n_eps)
+            .into_par_iter()
+            .map(|e| {
+                let sc = set.dataset.info().episodes[e].scenario.clone();
+                sc.map(|sc| drive_model(&sim, weather, &sc, cfg, ev.producers, &head.head, sensors))
+            })
+            .collect::<Option<Vec<_>>>()
+            .unwrap_or_default();
+        steps += results.iter().map(|r| r.steps as u64).sum::<u64>();
+        let summary = summarise(&results);
+        reporter.progress(format!(
+            "evaluate: closed loop {video}: {} {weather} {}: {}/{} turns",
+            cfg.models[entry].name,
+            sensors.name(),
+            summary.successes,
+            summary.drives
+        ));
+        trajectory_figure(
+            &out.join(format!("trajectories-{video}.png")),
+            set,
+            &sim,
+            &results,
+            video,
+            &cfg.models[entry].name,
+            sensors,
+        )?;
+        cases_out.push(ClosedLoopCase {
+            video,
+            model: cfg.models[entry].name.clone(),
+            weather: weather.name().into(),
+            sensors: sensors.name().into(),
+            summary,
+            paper: VIDEO_NOTES[(video - 1) as usize].into(),
+        });
+    }
+    Ok((cases_out, steps))
+}
 
-    // -------- ablation: every model over its seeds, plus the depth net itself.
+/// The ablation: every model over its seeds, plus the depth net itself.
+fn ablation(ev: &Evaluation<'_>, preds: &Predictions) -> Result<Vec<AblationRow>> {
+    let (cfg, p, sets) = (ev.cfg, ev.producers, ev.sets);
     let mut ablation = Vec::new();
     for (i, entry) in cfg.models.iter().enumerate() {
-        let seeds: Vec<u64> = heads
+        let seeds: Vec<u64> = ev
+            .heads
             .iter()
             .filter(|h| h.entry == i)
             .map(|h| h.seed)
@@ -337,51 +381,39 @@ pub fn write_report(
         seeds: 1,
         cells,
     });
+    Ok(ablation)
+}
 
-    // -------- failure catalogue, detection scores, calibration (issue 13).
-    let catalogue = failure_catalogue(cfg, p, heads, sets, out, &mut notes)?;
-
-    let report = Report {
-        generator: format!("evaluate {}", env!("CARGO_PKG_VERSION")),
-        config_file: config_path.display().to_string(),
-        inputs: Inputs {
-            seg: p.seg_file.clone(),
-            depth: p.depth_file.clone(),
-            test_sets: sets
-                .iter()
-                .map(|s| TestSetRef {
-                    path: s.path.display().to_string(),
-                    weather: weather_name(s),
-                    episodes: s.dataset.episodes().len(),
-                    samples: s.images.n,
-                })
-                .collect(),
-            models: heads
-                .iter()
-                .map(|h| ModelRef {
-                    name: cfg.models[h.entry].name.clone(),
-                    mode: mode_name(cfg.models[h.entry].mode).into(),
-                    seed: h.seed,
-                    file: FileRef {
-                        path: h.path.display().to_string(),
-                        sha256: h.sha256.clone(),
-                    },
-                })
-                .collect(),
-        },
-        huber: huber_table,
-        segmentation,
-        traces,
-        closed_loop,
-        ablation,
-        catalogue,
-        notes,
-    };
-    let json = serde_json::to_string_pretty(&report)
-        .map_err(|e| Error::Compute(format!("report to JSON: {e}")))?;
-    crate::data::io::write_bytes_atomic(&out.join("report.json"), json.as_bytes())?;
-    crate::data::io::write_bytes_atomic(&out.join("report.md"), report.to_markdown().as_bytes())?;
-    Ok((report, steps, closed_loop_s))
+/// What the report was made from: the producers, test sets and head files.
+fn inputs(ev: &Evaluation<'_>) -> Inputs {
+    let cfg = ev.cfg;
+    Inputs {
+        seg: ev.producers.seg_file.clone(),
+        depth: ev.producers.depth_file.clone(),
+        test_sets: ev
+            .sets
+            .iter()
+            .map(|s| TestSetRef {
+                path: s.path.display().to_string(),
+                weather: weather_name(s),
+                episodes: s.dataset.episodes().len(),
+                samples: s.images.n,
+            })
+            .collect(),
+        models: ev
+            .heads
+            .iter()
+            .map(|h| ModelRef {
+                name: cfg.models[h.entry].name.clone(),
+                mode: mode_name(cfg.models[h.entry].mode).into(),
+                seed: h.seed,
+                file: FileRef {
+                    path: h.path.display().to_string(),
+                    sha256: h.sha256.clone(),
+                },
+            })
+            .collect(),
+    }
 }
 
 /// The catalogue over the training weather's test set, and its heatmap.
