@@ -17,6 +17,7 @@ use std::process::{Command, Output, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
+use common::ci_runs::copy_dir;
 use common::{repo_root, write, write_dataset};
 use fusion_sim::Weather;
 
@@ -186,20 +187,28 @@ fn refused_config(bin: &str, toml: &str, run_dir: &Path, wanted: &[&str]) -> Str
     line
 }
 
-fn copy_dir(from: &Path, to: &Path) {
-    fs::create_dir_all(to).unwrap();
-    for e in fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        if e.file_name() == ".cache" {
-            continue;
-        }
-        let dst = to.join(e.file_name());
-        if e.file_type().unwrap().is_dir() {
-            copy_dir(&e.path(), &dst);
-        } else {
-            fs::copy(e.path(), &dst).unwrap();
-        }
-    }
+/// The stage whose valid config a config case edits.
+#[derive(Clone, Copy)]
+enum Stage {
+    Seg,
+    Depth,
+    Fusion,
+    Eval,
+}
+
+/// Runs `stage` on `edit` of its valid config (written to `bad.toml` in a
+/// scratch folder): refused as in [`refused_config`]. Returns the line.
+fn refused_edit(stage: Stage, edit: impl FnOnce(String) -> String, wanted: &[&str]) -> String {
+    let b = base();
+    let d = scratch();
+    let run_dir = d.path().join("run");
+    let (bin, toml) = match stage {
+        Stage::Seg => (SEG, seg_toml(&b.train, &run_dir)),
+        Stage::Depth => (DEPTH, depth_toml(&b.train, &run_dir)),
+        Stage::Fusion => (FUSION, fusion_toml(b, &run_dir, &b.seg, &b.depth)),
+        Stage::Eval => (EVAL, eval_toml(b, &run_dir, &b.head)),
+    };
+    refused_config(bin, &edit(toml), &run_dir, wanted)
 }
 
 /// A copy of the training set in `dir` (without its decoded cache).
@@ -229,14 +238,9 @@ fn tmp_files(dir: &Path) -> Vec<PathBuf> {
 
 #[test]
 fn config_comment_after_table_header_keeps_the_field_path() {
-    let b = base();
-    let d = scratch();
-    let run_dir = d.path().join("run");
-    let toml = depth_toml(&b.train, &run_dir).replace("lr = 0.003", "lr = \"fast\"");
-    let line = refused_config(
-        DEPTH,
-        &toml,
-        &run_dir,
+    let line = refused_edit(
+        Stage::Depth,
+        |t| t.replace("lr = 0.003", "lr = \"fast\""),
         &["bad.toml line 10", "field \"optimiser.lr\""],
     );
     assert!(!line.contains('#'), "{line}");
@@ -244,113 +248,72 @@ fn config_comment_after_table_header_keeps_the_field_path() {
 
 #[test]
 fn config_lr_infinite_as_f32() {
-    let b = base();
-    let d = scratch();
-    let run_dir = d.path().join("run");
-    let toml = depth_toml(&b.train, &run_dir).replace("lr = 0.003", "lr = 1e300");
-    refused_config(
-        DEPTH,
-        &toml,
-        &run_dir,
+    refused_edit(
+        Stage::Depth,
+        |t| t.replace("lr = 0.003", "lr = 1e300"),
         &["bad.toml line 10", "\"optimiser.lr\"", "f32"],
     );
 }
 
 #[test]
 fn config_eps_zero_as_f32() {
-    let b = base();
-    let d = scratch();
-    let run_dir = d.path().join("run");
-    let toml = depth_toml(&b.train, &run_dir).replace("lr = 0.003", "lr = 0.003\neps = 1e-50");
-    refused_config(
-        DEPTH,
-        &toml,
-        &run_dir,
+    refused_edit(
+        Stage::Depth,
+        |t| t.replace("lr = 0.003", "lr = 0.003\neps = 1e-50"),
         &["bad.toml line 11", "\"optimiser.eps\""],
     );
 }
 
 #[test]
 fn config_zero_filters() {
-    let b = base();
-    let d = scratch();
-    let run_dir = d.path().join("run");
-    let toml = depth_toml(&b.train, &run_dir) + "[model]\nfilters = [0, 5, 5]\n";
-    refused_config(
-        DEPTH,
-        &toml,
-        &run_dir,
+    refused_edit(
+        Stage::Depth,
+        |t| t + "[model]\nfilters = [0, 5, 5]\n",
         &["bad.toml", "\"model.filters[0]\"", "at least 1"],
     );
 }
 
 #[test]
 fn config_zero_batch_size() {
-    let b = base();
-    let d = scratch();
-    let run_dir = d.path().join("run");
-    let toml = depth_toml(&b.train, &run_dir).replace("batch_size = 4", "batch_size = 0");
-    refused_config(
-        DEPTH,
-        &toml,
-        &run_dir,
+    refused_edit(
+        Stage::Depth,
+        |t| t.replace("batch_size = 4", "batch_size = 0"),
         &["bad.toml line 6", "\"training.batch_size\""],
     );
 }
 
 #[test]
 fn config_huge_batch_size() {
-    let b = base();
-    let d = scratch();
-    let run_dir = d.path().join("run");
-    let toml = depth_toml(&b.train, &run_dir).replace("batch_size = 4", "batch_size = 100000000");
-    refused_config(
-        DEPTH,
-        &toml,
-        &run_dir,
+    refused_edit(
+        Stage::Depth,
+        |t| t.replace("batch_size = 4", "batch_size = 100000000"),
         &["bad.toml line 6", "\"training.batch_size\""],
     );
 }
 
 #[test]
 fn config_absurd_embedding_dim_is_an_error_not_an_abort() {
-    let b = base();
-    let d = scratch();
-    let run_dir = d.path().join("run");
-    let toml = seg_toml(&b.train, &run_dir) + "[model]\nembedding_dim = 4000000000\n";
-    refused_config(
-        SEG,
-        &toml,
-        &run_dir,
+    refused_edit(
+        Stage::Seg,
+        |t| t + "[model]\nembedding_dim = 4000000000\n",
         &["bad.toml line 9", "\"model.embedding_dim\""],
     );
 }
 
 #[test]
 fn config_empty_channel_list() {
-    let b = base();
-    let d = scratch();
-    let run_dir = d.path().join("run");
-    let toml = seg_toml(&b.train, &run_dir) + "[model]\nchannels = []\n";
-    refused_config(
-        SEG,
-        &toml,
-        &run_dir,
+    refused_edit(
+        Stage::Seg,
+        |t| t + "[model]\nchannels = []\n",
         &["bad.toml line 9", "\"model.channels\""],
     );
 }
 
 #[test]
 fn config_class_weights_of_the_wrong_length() {
-    let b = base();
-    let d = scratch();
-    let run_dir = d.path().join("run");
-    let toml = seg_toml(&b.train, &run_dir)
-        .replace("[training]", "class_weights = [1.0, 2.0]\n[training]");
-    refused_config(
-        SEG,
-        &toml,
-        &run_dir,
+    refused_edit(
+        Stage::Seg,
+        |t| t.replace("[training]", "class_weights = [1.0, 2.0]\n[training]"),
         &["bad.toml line 4", "\"class_weights\""],
     );
 }
@@ -370,97 +333,74 @@ fn config_missing_required_key() {
 
 #[test]
 fn config_zero_cond_size() {
-    let b = base();
-    let d = scratch();
-    let run_dir = d.path().join("run");
-    let toml = fusion_toml(b, &run_dir, &b.seg, &b.depth).replace(
-        "mode = \"conditional\"",
-        "mode = \"conditional\"\ncond_size = 0",
-    );
-    refused_config(
-        FUSION,
-        &toml,
-        &run_dir,
+    refused_edit(
+        Stage::Fusion,
+        |t| {
+            t.replace(
+                "mode = \"conditional\"",
+                "mode = \"conditional\"\ncond_size = 0",
+            )
+        },
         &["bad.toml line 9", "\"head.cond_size\""],
     );
 }
 
 #[test]
 fn config_absurd_head_width() {
-    let b = base();
-    let d = scratch();
-    let run_dir = d.path().join("run");
-    let toml = fusion_toml(b, &run_dir, &b.seg, &b.depth).replace(
-        "mode = \"conditional\"",
-        "mode = \"conditional\"\ncond_hidden = 3000000000",
-    );
-    refused_config(
-        FUSION,
-        &toml,
-        &run_dir,
+    refused_edit(
+        Stage::Fusion,
+        |t| {
+            t.replace(
+                "mode = \"conditional\"",
+                "mode = \"conditional\"\ncond_hidden = 3000000000",
+            )
+        },
         &["bad.toml line 9", "\"head.cond_hidden\""],
     );
 }
 
 #[test]
 fn config_probability_above_one() {
-    let b = base();
-    let d = scratch();
-    let run_dir = d.path().join("run");
-    let toml = fusion_toml(b, &run_dir, &b.seg, &b.depth) + "[failure]\np_rgb_fail = 2.0\n";
-    refused_config(
-        FUSION,
-        &toml,
-        &run_dir,
+    refused_edit(
+        Stage::Fusion,
+        |t| t + "[failure]\np_rgb_fail = 2.0\n",
         &["bad.toml line 15", "\"failure.p_rgb_fail\""],
     );
 }
 
 #[test]
 fn config_zero_drive_steps() {
-    let b = base();
-    let d = scratch();
-    let run_dir = d.path().join("eval");
-    let toml = eval_toml(b, &run_dir, &b.head).replace(
-        "enabled = false",
-        "enabled = true\n[closed_loop.drive]\nmax_steps = 0",
-    );
-    refused_config(
-        EVAL,
-        &toml,
-        &run_dir,
+    refused_edit(
+        Stage::Eval,
+        |t| {
+            t.replace(
+                "enabled = false",
+                "enabled = true\n[closed_loop.drive]\nmax_steps = 0",
+            )
+        },
         &["bad.toml line 14", "\"closed_loop.drive.max_steps\""],
     );
 }
 
 #[test]
 fn config_unknown_sensor_configuration() {
-    let b = base();
-    let d = scratch();
-    let run_dir = d.path().join("eval");
-    let toml = eval_toml(b, &run_dir, &b.head)
-        .replace("main_model", "sensors = [\"both\", \"lidar\"]\nmain_model");
-    refused_config(
-        EVAL,
-        &toml,
-        &run_dir,
+    refused_edit(
+        Stage::Eval,
+        |t| t.replace("main_model", "sensors = [\"both\", \"lidar\"]\nmain_model"),
         &["bad.toml line 5", "\"sensors[1]\"", "lidar"],
     );
 }
 
 #[test]
 fn config_main_model_not_listed() {
-    let b = base();
-    let d = scratch();
-    let run_dir = d.path().join("eval");
-    let toml = eval_toml(b, &run_dir, &b.head).replace(
-        "main_model = \"conditional, blank RGB\"",
-        "main_model = \"nope\"",
-    );
-    refused_config(
-        EVAL,
-        &toml,
-        &run_dir,
+    refused_edit(
+        Stage::Eval,
+        |t| {
+            t.replace(
+                "main_model = \"conditional, blank RGB\"",
+                "main_model = \"nope\"",
+            )
+        },
         &["bad.toml line 5", "\"main_model\""],
     );
 }
@@ -507,11 +447,11 @@ fn config_that_is_not_a_config_file() {
 
 #[test]
 fn config_syntax_error() {
-    let b = base();
-    let d = scratch();
-    let run_dir = d.path().join("run");
-    let toml = depth_toml(&b.train, &run_dir).replace("[optimiser]", "[optimiser");
-    refused_config(DEPTH, &toml, &run_dir, &["bad.toml line 9"]);
+    refused_edit(
+        Stage::Depth,
+        |t| t.replace("[optimiser]", "[optimiser"),
+        &["bad.toml line 9"],
+    );
 }
 
 #[test]

@@ -3,6 +3,8 @@
 //! refuses bad frames and keeps serving, outlives clients that vanish
 //! mid-frame, and the built-in simulator's closed loop drives through it.
 
+mod common;
+
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
@@ -17,129 +19,63 @@ use fusion_core::serve::client::Client;
 use fusion_core::serve::Address;
 use serde_json::{json, Value};
 
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../..")
-        .canonicalize()
-        .unwrap()
-}
-
-fn run(bin: &str, args: &[&str]) -> Output {
-    Command::new(bin)
-        .args(args)
-        .current_dir(root())
-        .env("FUSION_CACHE_DIR", root().join("target/test-cache"))
-        .output()
-        .unwrap()
-}
-
-fn ok(out: Output) -> Output {
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out
-}
+use common::ci_runs::{eval_with_models, run_in_repo as run, run_ok, CiRuns};
+use common::repo_root as root;
 
 /// The ci profile's producers, the conditional and multiplier heads and an
 /// evaluation of both, trained once into a temp folder for all tests.
 struct Trained {
-    dir: tempfile::TempDir,
+    ci: CiRuns,
+    /// The eval config the evaluation ran with.
+    eval: PathBuf,
 }
 
 impl Trained {
-    fn runs(&self) -> PathBuf {
-        self.dir.path().join("runs")
+    fn path(&self) -> &Path {
+        self.ci.path()
     }
 
-    /// configs/ci/<name> with `runs/ci` redirected into the temp folder, edited.
-    fn config(&self, name: &str, out: &str, edit: impl Fn(String) -> String) -> PathBuf {
-        let text = std::fs::read_to_string(root().join("configs/ci").join(name)).unwrap();
-        let path = self.dir.path().join(out);
-        std::fs::write(
-            &path,
-            edit(text.replace("runs/ci", self.runs().to_str().unwrap())),
-        )
-        .unwrap();
-        path
+    fn runs(&self) -> PathBuf {
+        self.ci.runs()
     }
 
     fn eval_dir(&self) -> PathBuf {
         self.runs().join("eval")
     }
 
-    /// configs/ci/drive.toml serving `head` (a fusion-<head> run), in a file
-    /// of its own per call (tests run in parallel: none rewrites another's).
+    /// configs/ci/drive.toml serving `head` (a fusion-<head> run).
     fn drive_config(&self, head: &str) -> PathBuf {
-        static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
-        let n = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        self.config("drive.toml", &format!("drive-{head}-{n}.toml"), |s| {
+        self.ci.config("drive.toml", |s| {
             s.replace("fusion-conditional/", &format!("fusion-{head}/"))
                 .replace("mode = \"conditional\"", &format!("mode = \"{head}\""))
         })
     }
 }
 
-/// Only the conditional and multiplier heads, one closed-loop episode.
-fn eval_edit(text: String) -> String {
-    let mut blocks = text.split("[[models]]");
-    let mut out = blocks.next().unwrap_or_default().to_string();
-    for block in blocks {
-        let named = |want: &str| {
-            block
-                .lines()
-                .any(|l| l.split('#').next().unwrap_or("").trim() == format!("name = \"{want}\""))
-        };
-        if named("conditional") || named("multiplier") {
-            out.push_str("[[models]]");
-            out.push_str(block);
-        } else if let Some(i) = block.find("[closed_loop]") {
-            out.push_str(&block[i..]);
-        }
-    }
-    out.replace("episodes = 2", "episodes = 1")
-        .replace("max_steps = 120", "max_steps = 40")
-}
-
 fn trained() -> &'static Trained {
     static TRAINED: OnceLock<Trained> = OnceLock::new();
     TRAINED.get_or_init(|| {
-        let t = Trained {
-            dir: tempfile::tempdir().unwrap(),
-        };
-        let cfg = |p: PathBuf| p.to_str().unwrap().to_string();
-        ok(run(
+        let ci = CiRuns::new();
+        run_ok(
             env!("CARGO_BIN_EXE_seg-train"),
-            &["--config", &cfg(t.config("seg.toml", "seg.toml", |s| s))],
-        ));
-        ok(run(
+            &ci.config("seg.toml", |s| s),
+            &[],
+        );
+        run_ok(
             env!("CARGO_BIN_EXE_depth-train"),
-            &[
-                "--config",
-                &cfg(t.config("depth.toml", "depth.toml", |s| s)),
-            ],
-        ));
+            &ci.config("depth.toml", |s| s),
+            &[],
+        );
         for mode in ["conditional", "multiplier"] {
-            let name = format!("fusion-{mode}.toml");
-            ok(run(
-                env!("CARGO_BIN_EXE_fusion-train"),
-                &[
-                    "--config",
-                    &cfg(t.config(&name, &name, |s| s)),
-                    "--seed",
-                    "1",
-                ],
-            ));
+            let cfg = ci.config(&format!("fusion-{mode}.toml"), |s| s);
+            run_ok(env!("CARGO_BIN_EXE_fusion-train"), &cfg, &["--seed", "1"]);
         }
-        ok(run(
-            env!("CARGO_BIN_EXE_evaluate"),
-            &[
-                "--config",
-                &cfg(t.config("eval.toml", "eval.toml", eval_edit)),
-            ],
-        ));
-        t
+        // Only the two served heads, one closed-loop episode.
+        let eval = ci.config("eval.toml", |s| {
+            eval_with_models(&s, &["conditional", "multiplier"], 40)
+        });
+        run_ok(env!("CARGO_BIN_EXE_evaluate"), &eval, &[]);
+        Trained { ci, eval }
     })
 }
 
@@ -421,7 +357,7 @@ fn the_simulators_closed_loop_drives_through_the_server() {
     let report: Value =
         serde_json::from_str(&std::fs::read_to_string(t.eval_dir().join("report.json")).unwrap())
             .unwrap();
-    let eval_cfg: Value = toml_to_json(&t.dir.path().join("eval.toml"));
+    let eval_cfg: Value = toml_to_json(&t.eval);
     let drive_cfg: DriveConfig =
         serde_json::from_value(eval_cfg["closed_loop"]["drive"].clone()).unwrap();
     // Video 1: the main model, ClearNoon, both sensors, the first test episode.
@@ -491,7 +427,7 @@ fn toml_to_json(path: &Path) -> Value {
 #[test]
 fn a_unix_socket_serves_and_bad_configs_are_refused_in_one_line() {
     let t = trained();
-    let sock = t.dir.path().join("drive.sock");
+    let sock = t.path().join("drive.sock");
     let listen = format!("unix:{}", sock.display());
     let server = Server::start(&t.drive_config("multiplier"), &listen);
     let info = server.client().info().unwrap();
@@ -503,6 +439,7 @@ fn a_unix_socket_serves_and_bad_configs_are_refused_in_one_line() {
     drop(server);
 
     let bin = env!("CARGO_BIN_EXE_drive");
+    let file_name = |p: &Path| p.file_name().unwrap().to_str().unwrap().to_string();
     let one_line = |out: Output, words: &[&str]| {
         assert!(!out.status.success());
         let err = String::from_utf8_lossy(&out.stderr).into_owned();
@@ -511,25 +448,25 @@ fn a_unix_socket_serves_and_bad_configs_are_refused_in_one_line() {
             assert!(err.contains(w), "{w:?} not in {err}");
         }
     };
-    let open = t.config("drive.toml", "drive-open.toml", |s| {
+    let open = t.ci.config("drive.toml", |s| {
         s.replace("127.0.0.1:7871", "0.0.0.0:7871")
     });
     one_line(
         run(bin, &["--config", open.to_str().unwrap()]),
-        &["drive-open.toml", "field \"listen\"", "not a loopback"],
+        &[&file_name(&open), "field \"listen\"", "not a loopback"],
     );
-    let swapped = t.config("drive.toml", "drive-swapped.toml", |s| {
+    let swapped = t.ci.config("drive.toml", |s| {
         s.replace("seg/seg.safetensors", "depth/depth.safetensors")
     });
     one_line(
         run(bin, &["--config", swapped.to_str().unwrap()]),
         &["depth.safetensors", "not a seg-train output"],
     );
-    let wrong_mode = t.config("drive.toml", "drive-mode.toml", |s| {
+    let wrong_mode = t.ci.config("drive.toml", |s| {
         s.replace("mode = \"conditional\"", "mode = \"naive\"")
     });
     one_line(
         run(bin, &["--config", wrong_mode.to_str().unwrap()]),
-        &["drive-mode.toml", "field \"mode\"", "Conditional"],
+        &[&file_name(&wrong_mode), "field \"mode\"", "Conditional"],
     );
 }

@@ -2,33 +2,14 @@
 //! fixtures: the report recomputes from predictions.csv, is deterministic,
 //! and bad inputs are refused with one line and no report left behind.
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 use std::sync::OnceLock;
 
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../..")
-        .canonicalize()
-        .unwrap()
-}
-
-fn run(bin: &str, config: &Path) -> Output {
-    run_with(bin, config, &[])
-}
-
-fn run_with(bin: &str, config: &Path, args: &[&str]) -> Output {
-    Command::new(bin)
-        .arg("--config")
-        .arg(config)
-        .args(args)
-        .current_dir(root())
-        // Decoded caches of the committed fixtures go under target/, not
-        // into fixtures/ (which another test walks).
-        .env("FUSION_CACHE_DIR", root().join("target/test-cache"))
-        .output()
-        .unwrap()
-}
+use common::ci_runs::{copy_dir, eval_with_models, run_in_repo, run_ok, CiRuns};
+use common::repo_root as root;
 
 /// A CSV file read strictly (every row as wide as the header, quoting as
 /// RFC 4180): the header and the rows.
@@ -50,6 +31,43 @@ fn read_csv_strictly(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
     (header, rows)
 }
 
+fn one_line_error(out: &Output) -> String {
+    assert!(!out.status.success(), "expected failure");
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+    err
+}
+
+/// The ci profile's producers and three heads, trained once for all tests.
+fn trained() -> &'static CiRuns {
+    static TRAINED: OnceLock<CiRuns> = OnceLock::new();
+    TRAINED.get_or_init(|| {
+        let t = CiRuns::new();
+        run_ok(
+            env!("CARGO_BIN_EXE_seg-train"),
+            &t.config("seg.toml", |s| s),
+            &[],
+        );
+        run_ok(
+            env!("CARGO_BIN_EXE_depth-train"),
+            &t.config("depth.toml", |s| s),
+            &[],
+        );
+        for mode in ["conditional", "multiplier", "health"] {
+            let cfg = t.config(&format!("fusion-{mode}.toml"), |s| s);
+            run_ok(env!("CARGO_BIN_EXE_fusion-train"), &cfg, &["--seed", "1"]);
+        }
+        t
+    })
+}
+
+fn evaluate(config: &Path) -> Output {
+    run_in_repo(
+        env!("CARGO_BIN_EXE_evaluate"),
+        &["--config", config.to_str().unwrap()],
+    )
+}
+
 fn ok(out: Output) -> Output {
     assert!(
         out.status.success(),
@@ -59,96 +77,12 @@ fn ok(out: Output) -> Output {
     out
 }
 
-fn one_line_error(out: &Output) -> String {
-    assert!(!out.status.success(), "expected failure");
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert_eq!(err.trim_end().lines().count(), 1, "{err}");
-    err
-}
-
-/// A temp folder with the ci profile's configs pointed into it, and the
-/// producers and two heads trained there once for all tests.
-struct Trained {
-    dir: tempfile::TempDir,
-}
-
-impl Trained {
-    fn runs(&self) -> PathBuf {
-        self.dir.path().join("runs")
-    }
-
-    /// configs/ci/<name> with `runs/ci` redirected into the temp folder.
-    fn config(&self, name: &str, edit: impl Fn(String) -> String) -> PathBuf {
-        let text = std::fs::read_to_string(root().join("configs/ci").join(name)).unwrap();
-        let text = edit(text.replace("runs/ci", self.runs().to_str().unwrap()));
-        // Named by content, so that differently edited copies never collide.
-        let path = self.dir.path().join(format!("{:x}-{name}", fxhash(&text)));
-        std::fs::write(&path, text).unwrap();
-        path
-    }
-}
-
-fn fxhash(s: &str) -> u64 {
-    s.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
-        (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
-    })
-}
-
-/// Only two heads and a short closed loop keep the test fast.
-fn eval_edit(text: String) -> String {
-    let mut blocks = text.split("[[models]]");
-    let mut out = blocks.next().unwrap_or_default().to_string();
-    for block in blocks {
-        let named = |want: &str| {
-            block
-                .lines()
-                .any(|l| l.split('#').next().unwrap_or("").trim() == format!("name = \"{want}\""))
-        };
-        if named("conditional") || named("multiplier") || named("health") {
-            out.push_str("[[models]]");
-            out.push_str(block);
-        } else if let Some(i) = block.find("[closed_loop]") {
-            // A dropped model block may carry the [closed_loop] tables after it.
-            out.push_str(&block[i..]);
-        }
-    }
-    out.replace("episodes = 2", "episodes = 1")
-        .replace("max_steps = 120", "max_steps = 30")
-}
-
-fn trained() -> &'static Trained {
-    static TRAINED: OnceLock<Trained> = OnceLock::new();
-    TRAINED.get_or_init(|| {
-        let t = Trained {
-            dir: tempfile::tempdir().unwrap(),
-        };
-        ok(run(
-            env!("CARGO_BIN_EXE_seg-train"),
-            &t.config("seg.toml", |s| s),
-        ));
-        ok(run(
-            env!("CARGO_BIN_EXE_depth-train"),
-            &t.config("depth.toml", |s| s),
-        ));
-        for mode in ["conditional", "multiplier", "health"] {
-            let cfg = t.config(&format!("fusion-{mode}.toml"), |s| s);
-            ok(run_with(
-                env!("CARGO_BIN_EXE_fusion-train"),
-                &cfg,
-                &["--seed", "1"],
-            ));
-        }
-        t
-    })
-}
-
-fn evaluate(config: &Path) -> Output {
-    run(env!("CARGO_BIN_EXE_evaluate"), config)
-}
-
-fn eval_config(t: &Trained, out: &str, extra: impl Fn(String) -> String) -> PathBuf {
+/// Two heads and a short closed loop keep the test fast; the report goes
+/// to `<runs>/<out>`.
+fn eval_config(t: &CiRuns, out: &str, extra: impl Fn(String) -> String) -> PathBuf {
     t.config("eval.toml", |s| {
-        extra(eval_edit(s).replace("/eval\"", &format!("/{out}\"")))
+        let s = eval_with_models(&s, &["conditional", "multiplier", "health"], 30);
+        extra(s.replace("/eval\"", &format!("/{out}\"")))
     })
 }
 
@@ -369,7 +303,7 @@ fn a_missing_test_set_is_refused() {
 #[test]
 fn a_test_set_with_another_camera_is_refused() {
     let t = trained();
-    let copy = t.dir.path().join("test-other-camera");
+    let copy = t.path().join("test-other-camera");
     copy_dir(&root().join("fixtures/ci/test-MidRainSunset"), &copy);
     let info = copy.join("dataset.json");
     let text = std::fs::read_to_string(&info)
@@ -399,17 +333,4 @@ fn an_unknown_sensor_configuration_is_refused() {
         "{err}"
     );
     assert!(!t.runs().join("eval-sensors").exists());
-}
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let p = entry.unwrap().path();
-        let dest = to.join(p.file_name().unwrap());
-        if p.is_dir() {
-            copy_dir(&p, &dest);
-        } else {
-            std::fs::copy(&p, &dest).unwrap();
-        }
-    }
 }
