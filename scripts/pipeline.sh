@@ -47,14 +47,48 @@ stage depth-train
 "$bin/depth-train" --config "$configs/depth.toml" --reuse
 
 # Stage 3: every fusion head of the profile, on the frozen producers, with
-# each seed of the ablation (into <run_dir>/seed-N).
+# each seed of the ablation (into <run_dir>/seed-N). The heads are
+# independent and small (a thread pool of two mostly waits on them), so they
+# run FUSION_JOBS at a time (default: one per core), each on one thread;
+# their results do not depend on the thread count (docs/performance.md).
+# Each head's output goes to runs/<profile>/logs/; a failed head stops the
+# pipeline once the running ones are done, with the end of its log shown.
 case "$profile" in ci) seeds="1";; *) seeds="1 2 3";; esac
+jobs_at_once="${FUSION_JOBS:-$(nproc)}"
+logs="runs/$profile/logs"
+mkdir -p "$logs"
+stage "fusion-train: $(ls "$configs"/fusion-*.toml | wc -l) heads x seeds $seeds, $jobs_at_once at a time"
+failed=0
+running=0
+run_head() {  # cfg seed name
+  if RAYON_NUM_THREADS=1 "$bin/fusion-train" --config "$1" --seed "$2" --reuse > "$logs/$3.log" 2>&1; then
+    echo "  $3: $(grep -h 'best epoch\|up to date' "$logs/$3.log" | tail -1 | sed 's/^fusion *//') ($(( $(date +%s) - started )) s)"
+  else
+    echo "  $3: FAILED; the end of $logs/$3.log:" >&2
+    tail -5 "$logs/$3.log" >&2
+    return 1
+  fi
+}
 for cfg in "$configs"/fusion-*.toml; do
   for seed in $seeds; do
-    stage "fusion-train $(basename "$cfg" .toml) seed $seed"
-    "$bin/fusion-train" --config "$cfg" --seed "$seed" --reuse
+    name="$(basename "$cfg" .toml)-seed-$seed"
+    while [ "$running" -ge "$jobs_at_once" ]; do
+      wait -n || failed=$((failed + 1))
+      running=$((running - 1))
+    done
+    [ "$failed" -eq 0 ] || break 2
+    run_head "$cfg" "$seed" "$name" &
+    running=$((running + 1))
   done
 done
+while [ "$running" -gt 0 ]; do
+  wait -n || failed=$((failed + 1))
+  running=$((running - 1))
+done
+if [ "$failed" -gt 0 ]; then
+  echo "error: fusion-train failed for $failed head(s); logs in $logs/" >&2
+  exit 1
+fi
 
 # Stage 4: the report. It is cheap next to training and never stale: rerun it.
 stage evaluate
