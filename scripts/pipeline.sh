@@ -69,8 +69,10 @@ run_head() {  # cfg seed name
     return 1
   fi
 }
-for cfg in "$configs"/fusion-*.toml; do
-  for seed in $seeds; do
+# Seed-major order: a head's later seeds start after its first has filled
+# any feature cache they share.
+for seed in $seeds; do
+  for cfg in "$configs"/fusion-*.toml; do
     name="$(basename "$cfg" .toml)-seed-$seed"
     while [ "$running" -ge "$jobs_at_once" ]; do
       wait -n || failed=$((failed + 1))
