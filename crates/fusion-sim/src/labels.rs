@@ -25,6 +25,9 @@ pub struct LabelStats {
     pub std_steer: f64,
     /// Fraction of frames with |steer| < 0.05.
     pub straight_fraction: f64,
+    /// Fraction of frames whose steer is exactly 0 (they fall in the
+    /// histogram's bin [0, 0.05)).
+    pub zero_fraction: f64,
     /// Autocorrelation of steer (within episodes) at [`LAGS`].
     pub autocorrelation: Vec<(usize, f64)>,
     /// Mean |steer(t+1) - steer(t)| within episodes.
@@ -87,6 +90,7 @@ pub fn label_stats(episodes: &[Vec<Record>]) -> LabelStats {
         mean_abs_steer: all.iter().map(|r| r.steer.abs()).sum::<f64>() / n,
         std_steer: var.sqrt(),
         straight_fraction: fraction(&|r| r.steer.abs() < STRAIGHT_BELOW),
+        zero_fraction: fraction(&|r| r.steer == 0.0),
         autocorrelation,
         mean_abs_step_change: change / steps.max(1) as f64,
         probe_correction_rate: fraction(&|r| r.probe_correction != 0.0),
@@ -141,8 +145,16 @@ mod tests {
         assert_eq!(s.counts[bin(-0.2)], 20);
         assert_eq!(s.counts.iter().sum::<usize>(), 40);
         // Straight driving: all in the two bins around zero, fraction 1.
-        let s = label_stats(&[vec![record(0.01, 0.0), record(-0.02, 0.0)]]);
+        let s = label_stats(&[vec![
+            record(0.01, 0.0),
+            record(-0.02, 0.0),
+            record(0.0, 0.0),
+            record(0.0, 0.0),
+        ]]);
         assert_eq!(s.straight_fraction, 1.0);
+        assert_eq!(s.zero_fraction, 0.5);
+        // An exact 0 lands in [0, 0.05), with the 0.01.
+        assert_eq!(s.counts[bin(0.0)], 3);
         assert_eq!(s.probe_correction_rate, 0.0);
     }
 }

@@ -568,6 +568,18 @@ pub fn route_of(cfg: &SimConfig, world_seed: u64, track_length_m: f64) -> Route 
     }
 }
 
+/// The town of `world_seed` (None on the staircase) and the route through
+/// it, without scenery: what a map of a drive shows.
+pub fn town_of(cfg: &SimConfig, world_seed: u64, track_length_m: f64) -> (Option<Town>, Route) {
+    match cfg.world {
+        WorldKind::Staircase => (None, route_of(cfg, world_seed, track_length_m)),
+        WorldKind::Town => {
+            let (town, route) = town_and_route(cfg, &mut Rng::new(world_seed), track_length_m);
+            (Some(town), route)
+        }
+    }
+}
+
 /// Arc lengths of the turns of a world's road (curves and, in a town,
 /// turns at junctions), for placing test-episode starts.
 pub fn turn_starts(cfg: &SimConfig, world_seed: u64, track_length_m: f64) -> Vec<(f64, Turn)> {

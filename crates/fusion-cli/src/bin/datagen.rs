@@ -69,6 +69,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         for (kind, s) in datagen::label_stats(&cfg) {
             println!("{kind:?}: {} frames of {}", s.frames, config_path.display());
             println!("  |steer| < 0.05           {:.3}", s.straight_fraction);
+            println!("  steer exactly 0          {:.3}", s.zero_fraction);
             println!(
                 "  mean |steer|, std        {:.4}, {:.4}",
                 s.mean_abs_steer, s.std_steer

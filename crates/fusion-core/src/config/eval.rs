@@ -267,3 +267,29 @@ impl Default for DriveConfig {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A bad junction count is refused in one line naming the file and the field.
+    #[test]
+    fn a_bad_junction_count_names_the_file_and_the_field() {
+        let quick = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/quick/eval.toml");
+        let text = std::fs::read_to_string(quick).unwrap();
+        assert!(text.contains("\njunctions = 3\n"));
+        let path = Path::new("bad-eval.toml");
+        EvalConfig::parse(&text, path).unwrap();
+        for bad in ["junctions = 0", "junctions = 21"] {
+            let err = EvalConfig::parse(&text.replace("junctions = 3", bad), path)
+                .unwrap_err()
+                .to_string();
+            assert!(!err.contains('\n'), "{err}");
+            assert!(err.contains("bad-eval.toml"), "{err}");
+            assert!(err.contains("closed_loop.drive.junctions"), "{err}");
+        }
+        // Left out, it takes the documented default.
+        let default = EvalConfig::parse(&text.replace("junctions = 3\n", ""), path).unwrap();
+        assert_eq!(default.closed_loop.drive.junctions, 3);
+    }
+}

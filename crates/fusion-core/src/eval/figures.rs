@@ -3,8 +3,9 @@
 
 use std::path::Path;
 
-use fusion_sim::sim::{road_of, route_of};
-use fusion_sim::town::Route;
+use fusion_sim::sim::{road_of, town_of};
+use fusion_sim::town::{RoadPiece, Route};
+use fusion_sim::track::Segment;
 use fusion_sim::track::Turn;
 use fusion_sim::{SimConfig, Weather};
 
@@ -75,19 +76,41 @@ pub fn trajectory_figure(
     sensors: Sensors,
 ) -> Result<()> {
     let junction_half = sim.town.junction_half_size(&sim.track);
-    let tracks: Vec<(Route, (f64, f64))> = (0..results.len())
-        .filter_map(|e| {
+    let tracks: Vec<(Route, Vec<Segment>, (f64, f64))> = results
+        .iter()
+        .enumerate()
+        .filter_map(|(e, r)| {
             let sc = set.dataset.info().episodes[e].scenario.as_ref()?;
-            let route = route_of(sim, sc.start.world_seed, sc.start.track_length_m);
-            let end = sc.turn_start_s.unwrap_or(sc.start.start_s) + 60.0;
-            Some((route, (sc.start.start_s, end)))
+            let (town, route) = town_of(sim, sc.start.world_seed, sc.start.track_length_m);
+            let start = sc.start.start_s;
+            // The drive's goal: past its turn and the junctions it had to go through.
+            let last_junction = route
+                .junctions
+                .iter()
+                .filter(|j| j.s_entry >= start)
+                .take(r.junctions as usize)
+                .map(|j| j.s_exit)
+                .last();
+            let end = (sc.turn_start_s.unwrap_or(start) + 60.0)
+                .max(last_junction.map_or(0.0, |s| s + 30.0))
+                .min(route.track.length());
+            let streets = town.map_or_else(Vec::new, |t| {
+                t.pieces
+                    .iter()
+                    .filter_map(|p| match p {
+                        RoadPiece::Street(seg) => Some(*seg),
+                        RoadPiece::Junction(_) => None,
+                    })
+                    .collect()
+            });
+            Some((route, streets, (start, end)))
         })
         .collect();
     let views: Vec<DriveView<'_>> = tracks
         .iter()
         .zip(results)
         .enumerate()
-        .map(|(e, ((route, range), r))| DriveView {
+        .map(|(e, ((route, streets, range), r))| DriveView {
             title: format!(
                 "{} {} {}",
                 set.dataset.episode(e).id(),
@@ -96,7 +119,13 @@ pub fn trajectory_figure(
                     Some(Turn::Right) => "right",
                     None => "",
                 },
-                if r.success { "ok" } else { "FAIL" }
+                if r.success {
+                    "ok".to_string()
+                } else if r.wrong_exit {
+                    format!("WRONG EXIT ({}/{})", r.junctions_passed, r.junctions)
+                } else {
+                    format!("FAIL ({}/{})", r.junctions_passed, r.junctions)
+                }
             ),
             track: &route.track,
             s_range: *range,
@@ -107,6 +136,7 @@ pub fn trajectory_figure(
                 .map(|j| j.centre)
                 .collect(),
             junction_half,
+            streets: streets.clone(),
             trajectory: &r.trajectory,
             success: r.success,
         })

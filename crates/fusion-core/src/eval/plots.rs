@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use fusion_sim::track::Track;
+use fusion_sim::track::{Segment, Track};
 use plotters::prelude::*;
 
 use crate::error::{Error, Result};
@@ -131,13 +131,17 @@ pub struct DriveView<'a> {
     /// Centres of the junctions the drive passes, and their half-size.
     pub junctions: Vec<[f64; 2]>,
     pub junction_half: f64,
+    /// The town's streets (drawn faintly, so that the exits a route did not
+    /// take show); empty on the staircase.
+    pub streets: Vec<Segment>,
     pub trajectory: &'a [[f64; 2]],
     pub success: bool,
 }
 
-/// Top-down view of several drives, one chart each: curbs (black), the
-/// route's lane centre (grey), junction squares (blue), the car's path
-/// (green if the drive succeeded, red if not).
+/// Top-down view of several drives, one chart each: the town's other
+/// streets (light grey curbs), the route's curbs (black) and lane centre
+/// (grey), junction squares (blue), the car's path (green if the drive
+/// succeeded, red if not).
 pub fn trajectories(path: &Path, title: &str, drives: &[DriveView<'_>], cols: usize) -> Result<()> {
     let cols = cols.max(1);
     let rows = drives.len().div_ceil(cols).max(1);
@@ -179,6 +183,27 @@ pub fn trajectories(path: &Path, title: &str, drives: &[DriveView<'_>], cols: us
                 .margin(8)
                 .build_cartesian_2d(cx - span..cx + span, cy - span..cy + span)
                 .map_err(|e| plot_error(path, e))?;
+            let in_view = |(x, y): (f64, f64)| (x - cx).abs() <= span && (y - cy).abs() <= span;
+            for seg in &view.streets {
+                for d in [-half, half] {
+                    let n = (seg.length / 0.5).ceil().max(1.0) as usize;
+                    let pts: Vec<(f64, f64)> = (0..=n)
+                        .map(|i| {
+                            let (p, yaw) = seg.pose_at(seg.length * i as f64 / n as f64);
+                            let (sy, cy) = yaw.sin_cos();
+                            // Right of the heading is (-sin, cos) (y right).
+                            (p[0] - d * sy, -(p[1] + d * cy))
+                        })
+                        .filter(|&q| in_view(q))
+                        .collect();
+                    chart
+                        .draw_series(LineSeries::new(
+                            pts,
+                            RGBColor(190, 190, 190).stroke_width(1),
+                        ))
+                        .map_err(|e| plot_error(path, e))?;
+                }
+            }
             for (pts, style) in [
                 (left, BLACK.stroke_width(2)),
                 (right, BLACK.stroke_width(2)),

@@ -277,17 +277,17 @@ impl Report {
         if self.closed_loop.is_empty() {
             let _ = writeln!(w, "Not run (see notes).\n");
         } else {
-            let _ = writeln!(w, "Success: through the turn without leaving the lane, touching a curb or colliding; through: got past the turn at all. Collisions: with vehicles / pedestrians; red: stop lines crossed on red.\n");
-            let _ = writeln!(w, "| video | model | weather | sensors | success | through | lane departures | curb contacts | collisions | red | mean abs lateral error (m) | paper |");
+            let _ = writeln!(w, "Success: through the turn (in a town: through the route's junctions) without leaving the lane, touching a curb or colliding; through: got there at all. Junctions: left by the route's exit / to go through; wrong exits: drives that left a junction by another legal exit (the model is never told the route; such a drive ends there, docs/evaluation.md). Collisions: with vehicles / pedestrians; red: stop lines crossed on red.\n");
+            let _ = writeln!(w, "| video | model | weather | sensors | success | through | junctions | wrong exits | lane departures | curb contacts | collisions | red | mean abs lateral error (m) | paper |");
             let _ = writeln!(
                 w,
-                "|---:|---|---|---|---:|---:|---:|---:|---:|---:|---:|---|"
+                "|---:|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"
             );
             for c in &self.closed_loop {
                 let s = &c.summary;
                 let _ = writeln!(
                     w,
-                    "| {} | {} | {} | {} | {}/{} | {}/{} | {} | {} | {} / {} | {} | {:.2} | {} |",
+                    "| {} | {} | {} | {} | {}/{} | {}/{} | {}/{} | {} | {} | {} | {} / {} | {} | {:.2} | {} |",
                     c.video,
                     c.model,
                     c.weather,
@@ -296,6 +296,9 @@ impl Report {
                     s.drives,
                     s.completions,
                     s.drives,
+                    s.junctions_passed,
+                    s.junctions,
+                    s.wrong_exits,
                     s.lane_departures,
                     s.curb_contacts,
                     s.vehicle_collisions,
