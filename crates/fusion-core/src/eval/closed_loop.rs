@@ -302,6 +302,12 @@ pub fn drive(
             break;
         }
     }
+    // A drive that ends inside a junction's zone (out of steps, off the
+    // road) took no other exit: what it did there counts.
+    if watch.inside && !result.wrong_exit {
+        result.lane_departures += watch.held_departures;
+        result.curb_contacts += watch.held_curbs;
+    }
     result.mean_abs_lateral_m = lateral_sum / result.steps.max(1) as f64;
     result.success = result.completed
         && result.lane_departures == 0
@@ -572,6 +578,61 @@ mod tests {
             }
         }
         panic!("only {checked} junctions with a street the route does not take");
+    }
+
+    /// A car that circles inside a junction until its steps run out took no
+    /// other exit: its lane departures there count.
+    #[test]
+    fn departures_inside_a_junction_count_when_the_drive_ends_there() {
+        let cfg = town(fusion_sim::traffic::TrafficConfig::default());
+        let half = cfg.town.junction_half_size(&cfg.track);
+        let scenario = EpisodeScenario {
+            start: Scenario {
+                world_seed: 3,
+                track_length_m: 600.0,
+                start_s: 20.0,
+                start_offset_m: 0.0,
+                start_speed: 7.0,
+            },
+            turn: None,
+            turn_start_s: None,
+        };
+        let mut sim = Simulator::new(cfg.clone(), Weather::ClearNoon, scenario.start);
+        let j = *sim
+            .world()
+            .junctions
+            .iter()
+            .find(|j| j.s_entry > 20.0)
+            .expect("a junction");
+        let mut circling = false;
+        let r = drive(
+            &cfg,
+            Weather::ClearNoon,
+            &scenario,
+            &DriveConfig {
+                max_steps: 400,
+                ..DriveConfig::default()
+            },
+            |_| {
+                let car = *sim.car();
+                circling |= (car.x - j.centre[0]).abs().max((car.y - j.centre[1]).abs()) < half;
+                // Full lock: a circle of about 1 m radius, inside the square.
+                let s = if circling { 1.0 } else { sim.expert_steer() };
+                sim.step(s);
+                s
+            },
+        );
+        assert!(circling);
+        assert!(
+            !r.wrong_exit && !r.completed && !r.success,
+            "{:?}",
+            (r.steps, r.junctions_passed)
+        );
+        assert!(
+            r.lane_departures > 0,
+            "{:?}",
+            (r.lane_departures, r.curb_contacts)
+        );
     }
 
     /// A policy that swerves onto a crowded sidewalk hits pedestrians; the
