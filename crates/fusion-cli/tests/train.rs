@@ -687,8 +687,8 @@ fn shipped_configs_parse_strictly_and_every_key_is_commented() {
             n += 1;
         }
     }
-    // Per profile: datagen, seg, depth, 11 fusion heads, eval.
-    assert_eq!(n, 3 * 15);
+    // Per profile: datagen, seg, depth, 12 fusion heads, eval.
+    assert_eq!(n, 3 * 16);
 }
 
 #[test]

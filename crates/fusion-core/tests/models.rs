@@ -312,6 +312,106 @@ fn the_health_head_needs_probes_and_its_certainty_never_trains_the_steer() {
     }
 }
 
+#[test]
+fn the_health_gate_feeds_a_gated_sensor_exactly_its_blank_input() {
+    use fusion_core::models::health::{fit, GateFit};
+    let b = 8;
+    let mut rng = Rng::new(9);
+    let d = randn(&mut rng, &[b, 5], 1.0);
+    let e = randn(&mut rng, &[b, 64], 1.0);
+    let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let qv: Vec<f32> = (0..b * 3).map(|i| (i % 5) as f32 * 0.1).collect();
+    let q = Tensor::from_slice(&qv, (b, 3), &Device::Cpu).unwrap();
+    let cfg = FusionConfig {
+        mode: FusionMode::HealthConditional,
+        certainty: true,
+        cond_size: 2,
+        gate_false_alarm: Some(0.1),
+        ..Default::default()
+    };
+    let (vm, head) = build(3, |vb| FusionHead::new(&cfg, vb));
+    assert!(head.has_gate());
+    let rows: Vec<usize> = (0..b).collect();
+    let rgb_q: Vec<f32> = qv.chunks(3).map(|r| r[0]).collect();
+    let depth_q: Vec<f32> = qv.chunks(3).flat_map(|r| [r[1], r[2]]).collect();
+    let f = fit(&flat(&e), 64, &flat(&d), 5, &rgb_q, &depth_q, &rows).unwrap();
+    head.set_health_fit(&vm, &f).unwrap();
+    // Unfitted, the gate never fires.
+    let open = head.forward_with_probes(&d, &e, Some(&q)).unwrap();
+    assert!(flat(open.gate.as_ref().unwrap()).iter().all(|&m| m < 0.0));
+    // Thresholds at the median score: about half the rows of each sensor gated.
+    let scores = flat(&head.gate_scores(&d, &e, &q).unwrap());
+    let median = |c: usize| {
+        let mut v: Vec<f32> = scores.iter().skip(c).step_by(2).copied().collect();
+        v.sort_by(f32::total_cmp);
+        v[b / 2]
+    };
+    let blank_e: Vec<f32> = (0..64).map(|i| i as f32 * 0.01).collect();
+    let blank_d = vec![0.5f32; 5];
+    let gate = GateFit {
+        depth_threshold: median(0),
+        rgb_threshold: median(1),
+        blank_depth: blank_d.clone(),
+        blank_depth_probes: vec![1.0, 0.0],
+        blank_embedding: blank_e.clone(),
+        blank_rgb_probes: vec![2.0],
+    };
+    head.set_gate(&vm, &gate).unwrap();
+    let out = head.forward_with_probes(&d, &e, Some(&q)).unwrap();
+    let margins = flat(out.gate.as_ref().unwrap());
+    let steer = flat(&out.steer);
+    let (dv, ev) = (flat(&d), flat(&e));
+    let mut gated = [0, 0];
+    for i in 0..b {
+        let (gd, ge) = (margins[2 * i] > 0.0, margins[2 * i + 1] > 0.0);
+        gated[0] += usize::from(gd);
+        gated[1] += usize::from(ge);
+        // The same row with the gate's replacements done by hand: the same steer.
+        let di = if gd {
+            blank_d.clone()
+        } else {
+            dv[i * 5..(i + 1) * 5].to_vec()
+        };
+        let ei = if ge {
+            blank_e.clone()
+        } else {
+            ev[i * 64..(i + 1) * 64].to_vec()
+        };
+        let qi = [
+            if ge { 2.0 } else { qv[i * 3] },
+            if gd { 1.0 } else { qv[i * 3 + 1] },
+            if gd { 0.0 } else { qv[i * 3 + 2] },
+        ];
+        let t = |v: &[f32], n: usize| Tensor::from_slice(v, (1, n), &Device::Cpu).unwrap();
+        let one = head
+            .forward_with_probes(&t(&di, 5), &t(&ei, 64), Some(&t(&qi, 3)))
+            .unwrap();
+        let s1 = flat(&one.steer)[0];
+        assert!(
+            (s1 - steer[i]).abs() <= 1e-6 * (1.0 + s1.abs()),
+            "row {i}: {s1} vs {}",
+            steer[i]
+        );
+    }
+    assert!(gated[0] > 0 && gated[0] < b, "{gated:?}");
+    assert!(gated[1] > 0 && gated[1] < b, "{gated:?}");
+    // The gate's constants are never trained.
+    for name in [
+        "health.gate.rgb.threshold",
+        "health.gate.depth.blank_features",
+    ] {
+        assert!(!fusion::is_trained(name), "{name}");
+    }
+    // A head without gate_false_alarm has none.
+    let plain = FusionConfig {
+        gate_false_alarm: None,
+        ..cfg
+    };
+    let (vm2, h2) = build(3, |vb| FusionHead::new(&plain, vb));
+    assert!(!h2.has_gate());
+    assert!(h2.set_gate(&vm2, &gate).is_err());
+}
+
 // ---------------------------------------------------------------- names
 
 #[test]

@@ -117,6 +117,24 @@ impl FusionTrainConfig {
                 ),
             ));
         }
+        if let Some(fa) = cfg.head.gate_false_alarm {
+            if cfg.head.mode != crate::models::fusion::FusionMode::HealthConditional {
+                return Err(Error::field(
+                    path,
+                    None,
+                    "head.gate_false_alarm",
+                    "only a health-conditional head has a health gate",
+                ));
+            }
+            if !(fa > 0.0 && fa <= 0.5) {
+                return Err(Error::field(
+                    path,
+                    None,
+                    "head.gate_false_alarm",
+                    format!("{fa}: a fraction of clean frames in (0, 0.5]"),
+                ));
+            }
+        }
         if cfg.head.embedding_dim != cfg.seg.model.embedding_dim {
             return Err(Error::field(
                 path,

@@ -110,12 +110,26 @@ impl CachePolicy {
     /// The cache file of `ds`, or `None` when the cache is off.
     pub fn path_for(&self, ds: &Dataset) -> Option<PathBuf> {
         match self {
-            CachePolicy::Off => None,
             CachePolicy::InDataset => Some(ds.root().join(CACHE_DIR).join(CACHE_FILE)),
+            _ => self.file_for(ds, ""),
+        }
+    }
+
+    /// Another cache file `name` of `ds` beside the decoded one (the
+    /// sensor bank, [`crate::features::store`]): `<dataset>/.cache/<name>.safetensors`
+    /// or `<dir>/<dataset name>-<hash>-<name>.safetensors`; `None` when off.
+    pub fn file_for(&self, ds: &Dataset, name: &str) -> Option<PathBuf> {
+        match self {
+            CachePolicy::Off => None,
+            CachePolicy::InDataset => Some(
+                ds.root()
+                    .join(CACHE_DIR)
+                    .join(format!("{name}.safetensors")),
+            ),
             CachePolicy::Dir(dir) => {
                 let abs = std::fs::canonicalize(ds.root()).unwrap_or_else(|_| ds.root().into());
                 let hash = hex(&Sha256::digest(abs.to_string_lossy().as_bytes()));
-                let name: String = abs
+                let base: String = abs
                     .file_name()
                     .map(|n| n.to_string_lossy().into_owned())
                     .unwrap_or_default()
@@ -128,7 +142,12 @@ impl CachePolicy {
                         }
                     })
                     .collect();
-                Some(dir.join(format!("{name}-{}.safetensors", &hash[..16])))
+                let suffix = if name.is_empty() {
+                    String::new()
+                } else {
+                    format!("-{name}")
+                };
+                Some(dir.join(format!("{base}-{}{suffix}.safetensors", &hash[..16])))
             }
         }
     }

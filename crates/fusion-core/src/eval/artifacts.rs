@@ -19,6 +19,7 @@ use crate::data::{cache::CachePolicy, Dataset, Images, LabelRemap, Wanted, DATAS
 use crate::error::{Error, Result};
 use crate::features::bank::{self, SensorBank};
 use crate::features::frozen::{sha256_hex, CONFIG_KEY, INPUTS_KEY, STAGE_KEY};
+use crate::features::store;
 use crate::models::{DepthNet, FusionHead, SegNet};
 use crate::reporter::Reporter;
 use crate::train::checkpoint::load_weights_strict;
@@ -280,7 +281,8 @@ pub fn load_test_sets(
         };
         let (rgb_slots, rgb_training): (Vec<_>, Vec<_>) = rgb_slots.into_iter().unzip();
         let (depth_slots, depth_training): (Vec<_>, Vec<_>) = depth_slots.into_iter().unzip();
-        let bank = bank::build(
+        let mut notes = load.notes.clone();
+        let (bank, bank_source) = store::build_stored(
             &bank::Producers {
                 seg: &producers.seg,
                 depth: &producers.depth,
@@ -288,18 +290,26 @@ pub fn load_test_sets(
                 max_depth_m: producers.max_depth_m,
                 batch: cfg.batch,
             },
+            &store::BankInputs {
+                seg_sha256: &producers.seg_file.sha256,
+                depth_sha256: &producers.depth_file.sha256,
+            },
+            &ds,
             &images,
             &rgb_slots,
             &depth_slots,
+            &policy,
+            &mut notes,
         )?;
-        for note in &load.notes {
+        for note in &notes {
             reporter.line(format!("evaluate: note: {note}"));
         }
         reporter.progress(format!(
-            "evaluate: {} ({weather}): {} samples {}, encoded",
+            "evaluate: {} ({weather}): {} samples {}, encoded ({})",
             path.display(),
             images.n,
-            load.describe()
+            load.describe(),
+            bank_source.describe()
         ));
         sets.push(TestSet {
             path,

@@ -21,7 +21,7 @@ use candle_core::Device;
 
 use super::metrics::{auroc, huber, laplace_coverage, std_dev};
 use super::report::{
-    CalibrationCell, Catalogue, CatalogueCell, CatalogueRow, DetectionRow, Sensor,
+    CalibrationCell, Catalogue, CatalogueCell, CatalogueRow, DetectionRow, GateRate, Sensor,
 };
 use crate::error::Result;
 use crate::features::bank::{DepthDraw, Pick, RgbDraw, SensorBank, Slot};
@@ -166,6 +166,8 @@ pub struct HeadOut {
     pub health: Option<Vec<Vec<f64>>>,
     /// Laplace scale `b` per sample.
     pub scale: Option<Vec<f64>>,
+    /// Health gate margins `[depth, RGB]` per sample (> 0: gated).
+    pub gate: Option<Vec<Vec<f64>>>,
 }
 
 fn rows_of(t: &candle_core::Tensor) -> Result<Vec<Vec<f64>>> {
@@ -195,6 +197,7 @@ pub fn predict(head: &FusionHead, bank: &SensorBank, picks: &[(Pick, Pick)]) -> 
             Some(s) => Some(col(&s.exp()?)?),
             None => None,
         },
+        gate: out.gate.as_ref().map(rows_of).transpose()?,
     })
 }
 
@@ -285,25 +288,49 @@ fn cases(sets: &[SetView<'_>], base: usize) -> Vec<Case> {
     out
 }
 
-/// Status signals of one head output: `(name, per-sample vector)`.
-fn status_signals(out: &HeadOut) -> Vec<(String, Vec<Vec<f64>>)> {
-    let mut s = Vec::new();
+/// Status signals of one head output: `(name, per-sample vector, whether
+/// the value itself is the score)`. The health gate's margins are scores
+/// as they stand (the gate fires above 0), every other signal is scored by
+/// its distance from the clean median (module docs).
+fn status_signals(out: &HeadOut) -> Vec<(String, Vec<Vec<f64>>, bool)> {
+    let mut s: Vec<(String, Vec<Vec<f64>>, bool)> = Vec::new();
+    if let Some(g) = &out.gate {
+        for (k, name) in GATE_SIGNALS.iter().enumerate() {
+            s.push(((*name).into(), g.iter().map(|r| vec![r[k]]).collect(), true));
+        }
+    }
     if let Some(m) = &out.multipliers {
-        s.push(("M_D".into(), m.iter().map(|r| vec![r[0]]).collect()));
-        s.push(("M_E".into(), m.iter().map(|r| vec![r[1]]).collect()));
+        s.push(("M_D".into(), m.iter().map(|r| vec![r[0]]).collect(), false));
+        s.push(("M_E".into(), m.iter().map(|r| vec![r[1]]).collect(), false));
     }
     if let Some(c) = &out.conditional {
-        s.push(("C".into(), c.clone()));
+        s.push(("C".into(), c.clone(), false));
     }
     if let Some(h) = &out.health {
         for (k, name) in SIGNALS.iter().enumerate() {
-            s.push(((*name).into(), h.iter().map(|r| vec![r[k]]).collect()));
+            s.push((
+                (*name).into(),
+                h.iter().map(|r| vec![r[k]]).collect(),
+                false,
+            ));
         }
     }
     if let Some(b) = &out.scale {
-        s.push(("scale".into(), b.iter().map(|&v| vec![v.ln()]).collect()));
+        s.push((
+            "scale".into(),
+            b.iter().map(|&v| vec![v.ln()]).collect(),
+            false,
+        ));
     }
     s
+}
+
+/// Names of the gate's two margins in the detection table.
+const GATE_SIGNALS: [&str; 2] = ["gate_depth", "gate_rgb"];
+
+/// Fraction of the rows of `margins` whose column `k` is above 0.
+fn fired(margins: &[Vec<f64>], k: usize) -> f64 {
+    margins.iter().filter(|r| r[k] > 0.0).count() as f64 / margins.len().max(1) as f64
 }
 
 /// Per-sample distance from the per-column median of `clean`.
@@ -432,7 +459,7 @@ pub fn run(inp: &Inputs<'_>) -> Result<Catalogue> {
     let mut sig_index = Vec::new(); // (head index, signal index in status_signals)
     for e in 0..inp.models.len() {
         if let Some(hi) = inp.heads.iter().position(|h| h.entry == e) {
-            for (k, (name, _)) in status_signals(&outs[0][hi]).iter().enumerate() {
+            for (k, (name, _, _)) in status_signals(&outs[0][hi]).iter().enumerate() {
                 signals.push(format!("{}: {name}", inp.models[e]));
                 sig_index.push((hi, k));
             }
@@ -443,9 +470,14 @@ pub fn run(inp: &Inputs<'_>) -> Result<Catalogue> {
         let auroc_row = sig_index
             .iter()
             .map(|&(hi, k)| {
-                let clean = &status_signals(&outs[0][hi])[k].1;
+                let (_, clean, raw) = &status_signals(&outs[0][hi])[k];
                 let failed = &status_signals(&outs[ci][hi])[k].1;
-                auroc(&deviation(clean, clean), &deviation(clean, failed))
+                if *raw {
+                    let col = |x: &[Vec<f64>]| -> Vec<f64> { x.iter().map(|r| r[0]).collect() };
+                    auroc(&col(clean), &col(failed))
+                } else {
+                    auroc(&deviation(clean, clean), &deviation(clean, failed))
+                }
             })
             .collect();
         detection.push(DetectionRow {
@@ -454,6 +486,31 @@ pub fn run(inp: &Inputs<'_>) -> Result<Catalogue> {
             training: c.training.into(),
             auroc: auroc_row,
         });
+    }
+
+    // How often the gate of each gated head's first seed fires, per case
+    // ("none": its false alarms on the clean test set).
+    let mut gate = Vec::new();
+    for e in 0..inp.models.len() {
+        let Some(hi) = inp
+            .heads
+            .iter()
+            .position(|h| h.entry == e && h.head.has_gate())
+        else {
+            continue;
+        };
+        for (ci, c) in cases.iter().enumerate() {
+            let Some(g) = &outs[ci][hi].gate else {
+                continue;
+            };
+            gate.push(GateRate {
+                model: inp.models[e].clone(),
+                failure: c.name.clone(),
+                samples: g.len(),
+                depth: fired(g, 0),
+                rgb: fired(g, 1),
+            });
+        }
     }
 
     // Calibration of every certainty head's first seed.
@@ -526,6 +583,7 @@ pub fn run(inp: &Inputs<'_>) -> Result<Catalogue> {
         signals,
         detection,
         calibration,
+        gate,
     })
 }
 

@@ -462,6 +462,21 @@ pub struct Catalogue {
     pub signals: Vec<String>,
     pub detection: Vec<DetectionRow>,
     pub calibration: Vec<CalibrationCell>,
+    /// Firing rates of every gated head's first seed (health heads with
+    /// `gate_false_alarm`), per catalogue row.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub gate: Vec<GateRate>,
+}
+
+/// How often a health gate fires on one catalogue row.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GateRate {
+    pub model: String,
+    pub failure: String,
+    pub samples: usize,
+    /// Fraction of samples whose depth / RGB input the gate replaced.
+    pub depth: f64,
+    pub rgb: f64,
 }
 
 fn opt3(v: Option<f64>) -> String {
@@ -469,7 +484,7 @@ fn opt3(v: Option<f64>) -> String {
 }
 
 impl Catalogue {
-    /// The three Markdown sections.
+    /// The Markdown sections (catalogue, detection, gate, calibration).
     pub fn to_markdown(&self) -> String {
         let mut md = String::new();
         let w = &mut md;
@@ -537,6 +552,27 @@ impl Catalogue {
                 };
             }
             let _ = writeln!(w);
+        }
+        if !self.gate.is_empty() {
+            let _ = writeln!(
+                w,
+                "\n## Health gate\n\nFraction of samples whose depth / RGB input the health gate replaced by the \
+                 blank input (first seed of each gated head; its threshold lets a fraction \
+                 `gate_false_alarm` of the clean training frames through as false alarms). `none`: \
+                 false alarms on the clean {} test set.\n",
+                self.base_weather
+            );
+            let _ = writeln!(
+                w,
+                "| model | failure | samples | depth gated | RGB gated |\n|---|---|---:|---:|---:|"
+            );
+            for g in &self.gate {
+                let _ = writeln!(
+                    w,
+                    "| {} | {} | {} | {:.3} | {:.3} |",
+                    g.model, g.failure, g.samples, g.depth, g.rgb
+                );
+            }
         }
         if !self.calibration.is_empty() {
             let _ = writeln!(

@@ -109,6 +109,7 @@ pub struct SensorBank {
 }
 
 /// The frozen producers and what to compute with them.
+#[derive(Clone, Copy)]
 pub struct Producers<'a> {
     pub seg: &'a SegNet,
     pub depth: &'a DepthNet,

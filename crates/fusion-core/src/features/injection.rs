@@ -9,8 +9,7 @@ use super::bank::{DepthDraw, Pick, RgbDraw, Slot};
 use crate::train::corruption::{frozen_frame, Corruption};
 use crate::train::failure::{FailureConfig, SensorCondition};
 
-/// Stream of the corruption slots' seeds (`Rng::derive(seed, 4)`; 1-3 are
-/// init, split and training draws).
+/// Stream of the corruption slots' seeds (`Rng::derive(corruption_seed, 4)`).
 pub const STREAM_CORRUPTION: u64 = 4;
 /// A frozen depth frame lags the true one by 5-30 frames in training.
 pub const FROZEN_LAG: (usize, usize) = (5, 30);
@@ -25,10 +24,19 @@ pub struct TrainingSlots {
     variants: usize,
 }
 
-/// The slots of `cfg`'s corruptions for training seed `seed` on images of
-/// side `side`.
-pub fn training_slots(cfg: &FailureConfig, seed: u64, side: usize) -> TrainingSlots {
-    let mut seeds = Rng::derive(seed, STREAM_CORRUPTION);
+/// The seed of slot `variant` of corruption `kind`: from `corruption_seed`
+/// and the kind alone (not the training seed, nor the other kinds
+/// configured), so two configs with the same corruptions draw the same rows.
+pub fn slot_seed(corruption_seed: u64, kind: Corruption, variant: usize) -> u64 {
+    let k = Corruption::ALL.iter().position(|&c| c == kind).unwrap_or(0) as u64;
+    let mut r = Rng::derive(corruption_seed, STREAM_CORRUPTION);
+    let base = r.next_u64();
+    Rng::derive(base ^ (k << 32 | variant as u64), STREAM_CORRUPTION).next_u64()
+}
+
+/// The slots of `cfg`'s corruptions (drawn from `cfg.corruption_seed`) on
+/// images of side `side`.
+pub fn training_slots(cfg: &FailureConfig, side: usize) -> TrainingSlots {
     let v = cfg.corruption_variants;
     let (mut rgb, mut depth, mut index) = (Vec::new(), Vec::new(), Vec::new());
     for &kind in cfg.corruptions.keys() {
@@ -44,7 +52,7 @@ pub fn training_slots(cfg: &FailureConfig, seed: u64, side: usize) -> TrainingSl
         index.push((kind, Some(table_len)));
         for variant in 0..v {
             let name = format!("{}#{variant}", kind.name());
-            let seed = seeds.next_u64();
+            let seed = slot_seed(cfg.corruption_seed, kind, variant);
             if kind.is_rgb() {
                 let draw: RgbDraw =
                     Box::new(move |r: &mut Rng| kind.draw_rgb(r, side).expect("an RGB kind"));
@@ -134,7 +142,7 @@ mod tests {
             "corruption_variants = 3\n[corruptions]\nrgb-fog = 0.1\ndepth-holes = 0.1\ndepth-frozen = 0.1\nrgb-blur = 0.1\n",
         )
         .unwrap();
-        let slots = training_slots(&cfg, 1, 16);
+        let slots = training_slots(&cfg, 16);
         // BTreeMap order: rgb-blur, rgb-fog, depth-holes, depth-frozen.
         assert_eq!(slots.rgb.len(), 6);
         assert_eq!(slots.depth.len(), 3);
@@ -152,10 +160,27 @@ mod tests {
             slots.picks(Corruption::DepthFrozen, 0, 5, 7, &ep),
             (Pick::Sample(2), Pick::Sample(7))
         );
-        // Same seed, same slot seeds; another seed, others.
-        let again = training_slots(&cfg, 1, 16);
-        let other = training_slots(&cfg, 2, 16);
-        assert_eq!(slots.rgb[0].seed, again.rgb[0].seed);
+        // Same corruption seed, same slot seeds, whatever else is configured;
+        // another corruption seed, others.
+        let fewer: FailureConfig =
+            toml::from_str("corruption_variants = 3\n[corruptions]\nrgb-fog = 0.3\n").unwrap();
+        let again = training_slots(&fewer, 16);
+        assert_eq!(again.rgb[0].name, "rgb-fog#0");
+        assert_eq!(slots.rgb[3].seed, again.rgb[0].seed);
+        let other = training_slots(
+            &FailureConfig {
+                corruption_seed: 14,
+                ..cfg.clone()
+            },
+            16,
+        );
         assert_ne!(slots.rgb[0].seed, other.rgb[0].seed);
+        let all: std::collections::BTreeSet<u64> = slots
+            .rgb
+            .iter()
+            .map(|s| s.seed)
+            .chain(slots.depth.iter().map(|s| s.seed))
+            .collect();
+        assert_eq!(all.len(), 9, "every slot has its own seed");
     }
 }

@@ -89,7 +89,7 @@ pub enum CondActivation {
 }
 
 /// Sizes of a fusion head. Keys that a mode does not use are ignored by it.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FusionConfig {
     pub mode: FusionMode,
@@ -113,6 +113,11 @@ pub struct FusionConfig {
     /// Predict a Laplace scale beside the steer (see the module docs).
     #[serde(skip_serializing_if = "is_false")]
     pub certainty: bool,
+    /// `health-conditional`: the health gate's false-alarm budget, the
+    /// fraction of clean training frames whose sensor it may gate (see the
+    /// module docs); absent: no gate.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gate_false_alarm: Option<f64>,
 }
 
 fn is_false(b: &bool) -> bool {
@@ -132,6 +137,7 @@ impl Default for FusionConfig {
             projection_dim: 16,
             standardise: true,
             certainty: false,
+            gate_false_alarm: None,
         }
     }
 }
@@ -149,6 +155,10 @@ pub struct FusionOutput {
     pub health: Option<Tensor>,
     /// `[B, 1]` predicted log Laplace scale `log b` (`certainty = true`).
     pub log_scale: Option<Tensor>,
+    /// `[B, 2]`, columns (depth, RGB): the health gate's margin, the gate
+    /// score minus its threshold; > 0: the sensor was gated (a health head
+    /// with `gate_false_alarm`).
+    pub gate: Option<Tensor>,
 }
 
 /// Bounds of the predicted `log b` (keeps `exp` finite early in training).
@@ -191,6 +201,53 @@ pub fn is_trained(name: &str) -> bool {
 /// Prefix of a health head's fitted constants (docs/weights.md).
 pub const HEALTH_PREFIX: &str = "health";
 
+/// The health gate's constants: per sensor a threshold on its gate score
+/// and the blank input (features and probes) that replaces a gated input.
+#[derive(Debug, Clone)]
+struct GateConsts {
+    depth_threshold: Tensor,
+    rgb_threshold: Tensor,
+    blank_depth: Tensor,
+    blank_depth_probes: Tensor,
+    blank_embedding: Tensor,
+    blank_rgb_probes: Tensor,
+}
+
+impl GateConsts {
+    fn new(depth_dim: usize, embedding_dim: usize, vb: VarBuilder) -> Result<Self> {
+        let (d, r) = (vb.pp("depth"), vb.pp("rgb"));
+        // Until fitted the thresholds gate nothing.
+        let never = Init::Const(f64::from(f32::MAX));
+        Ok(Self {
+            depth_threshold: d.get_with_hints(1, "threshold", never)?,
+            rgb_threshold: r.get_with_hints(1, "threshold", never)?,
+            blank_depth: d.get_with_hints(depth_dim, "blank_features", Init::Const(0.0))?,
+            blank_depth_probes: d.get_with_hints(
+                health::DEPTH_PROBES,
+                "blank_probes",
+                Init::Const(0.0),
+            )?,
+            blank_embedding: r.get_with_hints(
+                embedding_dim,
+                "blank_embedding",
+                Init::Const(0.0),
+            )?,
+            blank_rgb_probes: r.get_with_hints(
+                health::RGB_PROBES,
+                "blank_probes",
+                Init::Const(0.0),
+            )?,
+        })
+    }
+}
+
+/// `[B, N]` rows of `x` where `mask` `[B, 1]` is set replaced by `row` `[N]`.
+fn replace_rows(mask: &Tensor, row: &Tensor, x: &Tensor) -> Result<Tensor> {
+    let shape = x.shape();
+    mask.broadcast_as(shape)?
+        .where_cond(&row.unsqueeze(0)?.broadcast_as(shape)?, x)
+}
+
 /// The health head's constants (see the module docs).
 #[derive(Debug, Clone)]
 struct HealthConsts {
@@ -200,15 +257,22 @@ struct HealthConsts {
     depth_precision: Tensor,
     signal_mean: Tensor,
     signal_std: Tensor,
+    gate: Option<GateConsts>,
 }
 
 impl HealthConsts {
-    fn new(depth_dim: usize, embedding_dim: usize, vb: VarBuilder) -> Result<Self> {
+    fn new(depth_dim: usize, embedding_dim: usize, gated: bool, vb: VarBuilder) -> Result<Self> {
         let e = vb.pp("embedding");
         let d = vb.pp("depth");
         let s = vb.pp("signals");
         let n = health::N_SIGNALS;
+        let gate = if gated {
+            Some(GateConsts::new(depth_dim, embedding_dim, vb.pp("gate"))?)
+        } else {
+            None
+        };
         Ok(Self {
+            gate,
             emb_mean: e.get_with_hints(embedding_dim, "mean", Init::Const(0.0))?,
             emb_precision: e.get_with_hints(
                 (embedding_dim, embedding_dim),
@@ -239,6 +303,38 @@ impl HealthConsts {
         let raw = Tensor::cat(&[&le, &q.narrow(1, 0, 1)?, &ld, &q.narrow(1, 1, 2)?], 1)?; // [B, 5]
         raw.broadcast_sub(&self.signal_mean)?
             .broadcast_div(&self.signal_std)
+    }
+
+    /// `[B, 2]` gate scores, columns (depth, RGB): the largest standardised
+    /// signal of each sensor (depth: its Mahalanobis distance, invalid and
+    /// far fractions; RGB: its Mahalanobis distance and the seg entropy).
+    fn gate_scores(&self, d: &Tensor, e: &Tensor, q: &Tensor) -> Result<Tensor> {
+        let h = self.signals(d, e, q)?; // [B, 5]
+        let rgb = h.narrow(1, 0, 2)?.max_keepdim(1)?; // [B, 1]
+        let depth = h.narrow(1, 2, 3)?.max_keepdim(1)?; // [B, 1]
+        Tensor::cat(&[&depth, &rgb], 1)
+    }
+
+    /// The gated inputs `(d, e, q)` and the gate margins `[B, 2]`: a sensor
+    /// whose score exceeds its threshold gets the blank input (features and
+    /// probes) instead of its own, exactly what blank-failure training showed.
+    fn apply_gate(
+        &self,
+        g: &GateConsts,
+        d: &Tensor,
+        e: &Tensor,
+        q: &Tensor,
+    ) -> Result<(Tensor, Tensor, Tensor, Tensor)> {
+        let thresholds = Tensor::cat(&[&g.depth_threshold, &g.rgb_threshold], 0)?; // [2]
+        let margin = self.gate_scores(d, e, q)?.broadcast_sub(&thresholds)?; // [B, 2]
+        let failed_d = margin.narrow(1, 0, 1)?.gt(0f32)?; // u8 [B, 1]
+        let failed_e = margin.narrow(1, 1, 1)?.gt(0f32)?;
+        let d = replace_rows(&failed_d, &g.blank_depth, d)?;
+        let e = replace_rows(&failed_e, &g.blank_embedding, e)?;
+        let q_rgb = replace_rows(&failed_e, &g.blank_rgb_probes, &q.narrow(1, 0, 1)?)?;
+        let q_depth = replace_rows(&failed_d, &g.blank_depth_probes, &q.narrow(1, 1, 2)?)?;
+        let q = Tensor::cat(&[&q_rgb, &q_depth], 1)?; // [B, 3]
+        Ok((d, e, q, margin))
     }
 }
 
@@ -366,6 +462,7 @@ impl FusionHead {
                     consts: HealthConsts::new(
                         cfg.depth_dim,
                         cfg.embedding_dim,
+                        cfg.gate_false_alarm.is_some(),
                         vb.pp(HEALTH_PREFIX),
                     )?,
                 };
@@ -476,6 +573,56 @@ impl FusionHead {
         Ok(())
     }
 
+    /// Sets a gated health head's gate constants in `varmap` (the head's own).
+    pub fn set_gate(&self, varmap: &VarMap, fit: &health::GateFit) -> Result<()> {
+        if !self.has_gate() {
+            bail!("fusion head: only a health-conditional head with gate_false_alarm has a gate")
+        }
+        let data = varmap
+            .data()
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+        let parts: [(&str, &[f32]); 6] = [
+            ("depth.threshold", &[fit.depth_threshold]),
+            ("rgb.threshold", &[fit.rgb_threshold]),
+            ("depth.blank_features", &fit.blank_depth),
+            ("depth.blank_probes", &fit.blank_depth_probes),
+            ("rgb.blank_embedding", &fit.blank_embedding),
+            ("rgb.blank_probes", &fit.blank_rgb_probes),
+        ];
+        for (name, values) in parts {
+            let key = format!("{HEALTH_PREFIX}.gate.{name}");
+            let Some(var) = data.get(&key) else {
+                bail!("fusion head: {key} is not in this head's VarMap")
+            };
+            if var.elem_count() != values.len() {
+                bail!("fusion head: {key} needs {} values", var.elem_count())
+            }
+            var.set(&Tensor::from_slice(values, values.len(), var.device())?)?;
+        }
+        Ok(())
+    }
+
+    /// Whether the head has a health gate.
+    pub fn has_gate(&self) -> bool {
+        matches!(&self.head, Head::HealthConditional { consts, .. } if consts.gate.is_some())
+    }
+
+    /// A health head's `[B, 2]` gate scores (depth, RGB) of raw inputs and
+    /// probes `[B, 3]`, before any gating (fusion-train fits the thresholds
+    /// on them).
+    pub fn gate_scores(
+        &self,
+        depth: &Tensor,
+        embedding: &Tensor,
+        probes: &Tensor,
+    ) -> Result<Tensor> {
+        match &self.head {
+            Head::HealthConditional { consts, .. } => consts.gate_scores(depth, embedding, probes),
+            _ => bail!("fusion head: only a health-conditional head has gate scores"),
+        }
+    }
+
     /// Whether the head needs the producers' probes (`health-conditional`).
     pub fn needs_probes(&self) -> bool {
         matches!(self.head, Head::HealthConditional { .. })
@@ -536,6 +683,19 @@ impl FusionHead {
                 embedding.dims()
             )
         }
+        // The health gate first: a gated sensor's raw input becomes the
+        // blank one, and everything below sees only that.
+        let gated;
+        let (depth, embedding, probes, gate) = match (&self.head, probes) {
+            (Head::HealthConditional { consts, .. }, Some(q)) => match &consts.gate {
+                Some(g) => {
+                    gated = consts.apply_gate(g, depth, embedding, q)?;
+                    (&gated.0, &gated.1, Some(&gated.2), Some(gated.3.clone()))
+                }
+                None => (depth, embedding, probes, None),
+            },
+            _ => (depth, embedding, probes, None),
+        };
         let (raw_depth, raw_embedding) = (depth, embedding);
         let (depth, embedding) = match &self.standardise {
             Some((sd, se)) => (&sd.forward(depth)?, &se.forward(embedding)?),
@@ -607,6 +767,7 @@ impl FusionHead {
             conditional,
             health,
             log_scale: None,
+            gate,
         };
         Ok((out, x))
     }

@@ -304,8 +304,53 @@ pub fn raw_signals(
     ]
 }
 
+/// A health gate's constants (docs/models.md, "The health gate"): per
+/// sensor the threshold on its gate score and the blank input that
+/// replaces a gated one.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GateFit {
+    pub depth_threshold: f32,
+    pub rgb_threshold: f32,
+    pub blank_depth: Vec<f32>,
+    pub blank_depth_probes: Vec<f32>,
+    pub blank_embedding: Vec<f32>,
+    pub blank_rgb_probes: Vec<f32>,
+}
+
+/// The threshold that at most a fraction `false_alarm` of `scores` exceed:
+/// the smallest score with at least `(1 - false_alarm)` of them at or below
+/// it. NaN scores count as exceeding any threshold.
+pub fn gate_threshold(scores: &[f32], false_alarm: f64) -> f32 {
+    let mut s: Vec<f32> = scores.iter().copied().filter(|v| !v.is_nan()).collect();
+    if s.is_empty() {
+        return f32::MAX;
+    }
+    s.sort_by(f32::total_cmp);
+    let m = scores.len() as f64;
+    // Rows allowed above the threshold, NaNs included.
+    let allowed = (false_alarm * m).floor() as usize;
+    let above_nan = allowed.saturating_sub(scores.len() - s.len());
+    let k = s.len().saturating_sub(above_nan + 1);
+    s[k]
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn the_gate_threshold_lets_through_the_budget_and_no_more() {
+        let scores: Vec<f32> = (0..1000).map(|i| i as f32).collect();
+        let t = gate_threshold(&scores, 0.005);
+        assert_eq!(scores.iter().filter(|&&s| s > t).count(), 5);
+        assert_eq!(gate_threshold(&scores, 0.0), 999.0);
+        // Ties at the threshold are not gated: never more than the budget.
+        let tied = vec![1.0f32; 100];
+        assert_eq!(gate_threshold(&tied, 0.1), 1.0);
+        let mut with_nan = scores.clone();
+        with_nan[0] = f32::NAN;
+        let t = gate_threshold(&with_nan, 0.005);
+        assert_eq!(with_nan.iter().filter(|&&s| s.is_nan() || s > t).count(), 5);
+    }
+
     use super::*;
 
     #[test]

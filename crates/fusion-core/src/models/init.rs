@@ -50,8 +50,12 @@ pub fn init_pytorch_default(varmap: &VarMap, rng: &mut Rng) -> Result<()> {
     let mut names: Vec<&String> = data.keys().collect();
     names.sort();
     for name in names {
-        // Constants set from data (standardisation, health fits).
-        if name.ends_with(".mean") || name.ends_with(".std") || name.ends_with(".precision") {
+        // Constants set from data (standardisation, health fits and gate).
+        if name.ends_with(".mean")
+            || name.ends_with(".std")
+            || name.ends_with(".precision")
+            || name.starts_with("health.gate.")
+        {
             continue;
         }
         let var = &data[name];

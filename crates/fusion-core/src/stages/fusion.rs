@@ -27,12 +27,14 @@ use super::depth::MAX_DEPTH_KEY;
 use super::preamble::{mean_steer_baseline, open_training_data, TrainingData};
 use super::run_dir::{precheck, prepare, RunOptions};
 use crate::config::fusion::FusionTrainConfig;
+use crate::data::cache::CachePolicy;
 use crate::data::Wanted;
 use crate::error::{Error, Result};
 use crate::eval::report::sig3;
 use crate::features::bank::{self, Pick, SensorBank};
 use crate::features::frozen::{load_prefixed, FrozenFile};
 use crate::features::injection::{training_slots, TrainingSlots};
+use crate::features::store;
 use crate::models::{build_initialised, fusion, DepthNet, FusionHead, SegNet};
 use crate::train::epoch::{BatchLoss, STREAM_INIT};
 use crate::train::loss::laplace_nll;
@@ -295,6 +297,92 @@ fn mixture(injector: &FailureInjector) -> [f64; 5] {
     ]
 }
 
+/// Gate scores `[rows, 2]` (depth, RGB) of the bank's `pairs`, row-major.
+fn gate_scores(head: &FusionHead, bank: &SensorBank, pairs: &[(Pick, Pick)]) -> Result<Vec<f32>> {
+    let mut out = Vec::with_capacity(2 * pairs.len());
+    for chunk in pairs.chunks(1024) {
+        let x = bank.batch(chunk, &Device::Cpu)?;
+        let q = x
+            .probes
+            .as_ref()
+            .ok_or_else(|| Error::Compute("the health gate needs the bank's probes".into()))?;
+        let s = head.gate_scores(&x.depth, &x.embedding, q)?; // [B, 2]
+        out.extend(s.flatten_all()?.to_vec1::<f32>()?);
+    }
+    Ok(out)
+}
+
+/// Fits the health gate of a health head on the clean training rows
+/// `train` at false-alarm budget `fa` (docs/models.md, "The health gate")
+/// and sets it in `varmap`; returns a log line with the thresholds and how
+/// often each corruption slot trips the gate.
+fn fit_gate(
+    head: &FusionHead,
+    varmap: &VarMap,
+    bank: &SensorBank,
+    train: &[usize],
+    fa: f64,
+) -> Result<String> {
+    let clean: Vec<(Pick, Pick)> = train
+        .iter()
+        .map(|&i| (Pick::Sample(i), Pick::Sample(i)))
+        .collect();
+    let s = gate_scores(head, bank, &clean)?;
+    let column = |c: usize| -> Vec<f32> { s.iter().skip(c).step_by(2).copied().collect() };
+    let n = bank.n;
+    let fit = crate::models::health::GateFit {
+        depth_threshold: crate::models::health::gate_threshold(&column(0), fa),
+        rgb_threshold: crate::models::health::gate_threshold(&column(1), fa),
+        blank_depth: bank.depth.row(n).to_vec(),
+        blank_depth_probes: bank.depth.probe(n).to_vec(),
+        blank_embedding: bank.rgb.row(n).to_vec(),
+        blank_rgb_probes: bank.rgb.probe(n).to_vec(),
+    };
+    head.set_gate(varmap, &fit)?;
+    // How often the gate fires on the training rows of each slot.
+    let mut rates = Vec::new();
+    let slots = bank
+        .rgb_slots
+        .iter()
+        .enumerate()
+        .map(|(k, name)| (name, 1, k, true))
+        .chain(
+            bank.depth_slots
+                .iter()
+                .enumerate()
+                .map(|(k, name)| (name, 0, k, false)),
+        );
+    for (name, col, k, rgb) in slots {
+        let pairs: Vec<(Pick, Pick)> = train
+            .iter()
+            .map(|&i| {
+                if rgb {
+                    (Pick::Sample(i), Pick::Slot(k, i))
+                } else {
+                    (Pick::Slot(k, i), Pick::Sample(i))
+                }
+            })
+            .collect();
+        let sc = gate_scores(head, bank, &pairs)?;
+        let thr = if rgb {
+            fit.rgb_threshold
+        } else {
+            fit.depth_threshold
+        };
+        let fired = sc.iter().skip(col).step_by(2).filter(|&&v| v > thr).count();
+        rates.push(format!(
+            "{name} {:.2}",
+            fired as f64 / train.len().max(1) as f64
+        ));
+    }
+    Ok(format!(
+        "health gate at false-alarm budget {fa}: thresholds depth {:.3}, RGB {:.3}; fires on training rows: {}",
+        fit.depth_threshold,
+        fit.rgb_threshold,
+        rates.join(", ")
+    ))
+}
+
 /// Whether the run folder already holds a head trained from the same config
 /// *and* from the same frozen producer files (their sha256 is compared with
 /// the one recorded in the output).
@@ -366,9 +454,10 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
     let dev = Device::Cpu;
     let t1 = Instant::now();
     let seed = cfg.training.seed;
-    let slots = training_slots(&cfg.failure, seed, images.side);
+    let slots = training_slots(&cfg.failure, images.side);
     let health = cfg.head.mode == fusion::FusionMode::HealthConditional;
-    let bank = bank::build(
+    let mut notes = Vec::new();
+    let (bank, bank_source) = store::build_stored(
         &bank::Producers {
             seg: &producers.seg,
             depth: &producers.depth,
@@ -376,10 +465,20 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
             max_depth_m: cfg.depth.max_depth_m,
             batch: cfg.extract_batch,
         },
+        &store::BankInputs {
+            seg_sha256: &producers.seg_file.sha256,
+            depth_sha256: &producers.depth_file.sha256,
+        },
+        &ds,
         &images,
         &slots.rgb,
         &slots.depth,
+        &CachePolicy::from_env()?,
+        &mut notes,
     )?;
+    for note in notes {
+        opts.reporter.line(format!("{STAGE:<6} note: {note}"));
+    }
     let extract_s = t1.elapsed().as_secs_f64();
     let split = split_for_training(&ds, &images, &cfg.training)?;
     if split.train.len() < 2 {
@@ -390,12 +489,12 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
     }
     let rows = bank.rgb.len() + bank.depth.len() - 2 * (images.n + 1);
     opts.reporter.line(format!(
-        "{STAGE:<6} {}: {} samples {}, features in {extract_s:.1} s ({:.0} samples/s; {rows} corrupted rows{}); {} train, {} validation",
+        "{STAGE:<6} {}: {} samples {}, features in {extract_s:.1} s ({rows} corrupted rows{}; {}); {} train, {} validation",
         ds.root().display(),
         images.n,
         load.describe(),
-        images.n as f64 / extract_s.max(1e-9),
         if health { ", with probes" } else { "" },
+        bank_source.describe(),
         split.train.len(),
         split.val.len(),
     ));
@@ -419,6 +518,10 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
             &split.train,
         )?;
         head.set_health_fit(&varmap, &fit)?;
+        if let Some(fa) = cfg.head.gate_false_alarm {
+            let line = fit_gate(&head, &varmap, &bank, &split.train, fa)?;
+            opts.reporter.line(format!("{STAGE:<6} {line}"));
+        }
     }
     // Only the head's trained variables: the producers are frozen, the input
     // statistics are constants.

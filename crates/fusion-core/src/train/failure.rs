@@ -63,6 +63,18 @@ pub struct FailureConfig {
     /// encoder sees every corrupted image once; training picks one of them).
     #[serde(skip_serializing_if = "is_default_variants")]
     pub corruption_variants: usize,
+    /// Seed of the corruption draws, independent of the training seed, so
+    /// that every seed and config with the same corruptions shares one bank
+    /// of corrupted rows (`crate::features::store`).
+    #[serde(skip_serializing_if = "is_default_corruption_seed")]
+    pub corruption_seed: u64,
+}
+
+/// Default of `corruption_seed` (a documented choice: any value is as good).
+pub const DEFAULT_CORRUPTION_SEED: u64 = 13;
+
+fn is_default_corruption_seed(v: &u64) -> bool {
+    *v == DEFAULT_CORRUPTION_SEED
 }
 
 /// Default of `corruption_variants`.
@@ -81,6 +93,7 @@ impl Default for FailureConfig {
             p_swap: 0.5,
             corruptions: BTreeMap::new(),
             corruption_variants: DEFAULT_VARIANTS,
+            corruption_seed: DEFAULT_CORRUPTION_SEED,
         }
     }
 }
