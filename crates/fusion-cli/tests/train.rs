@@ -819,3 +819,155 @@ fn a_stage_prints_only_through_the_reporter_its_caller_gives() {
     );
     assert!(reporter.captured_text(Channel::Status).is_empty());
 }
+
+// ------------------------------------------------ the health gate and the stored bank (issue 13)
+
+/// A health head config with corruptions; `head` is added to `[head]`.
+fn gated_toml(f: &Fixture, run_dir: &Path, mode: &str, head: &str) -> String {
+    format!(
+        "run_dir = {run_dir:?}\ntrain_data = {:?}\n[seg]\nweights = {:?}\n[depth]\nweights = {:?}\n\
+         [head]\nmode = {mode:?}\ncond_size = 4\n{head}\n\
+         [training]\nepochs = 2\nbatch_size = 4\nval_fraction = 0.34\npatience = 0\n\
+         [failure]\np_depth_blank = 0.2\np_rgb_fail = 0.2\n[failure.corruptions]\nrgb-dark = 0.1\ndepth-holes = 0.1\n",
+        f.data,
+        f.seg.join("seg.safetensors"),
+        f.depth.join("depth.safetensors")
+    )
+}
+
+#[test]
+fn a_gated_head_stores_its_gate_and_a_second_seed_reads_the_stored_bank() {
+    let f = fixture();
+    // Files younger than the caches' racy window are never cached.
+    std::thread::sleep(std::time::Duration::from_millis(2100));
+    let dir = tempfile::tempdir_in(&f.root).unwrap();
+    let cache = dir.path().join("cache");
+    let toml = gated_toml(
+        f,
+        &dir.path().join("run"),
+        "health-conditional",
+        "gate_false_alarm = 0.1",
+    );
+    let cfg = write(&dir.path().join("gate.toml"), &toml);
+    let train = |seed: &str| {
+        let out = std::process::Command::new(FUSION)
+            .args(["--config", &cfg, "--seed", seed])
+            .env("FUSION_CACHE_DIR", &cache)
+            .output()
+            .unwrap();
+        ok(&out);
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    let first = train("1");
+    assert!(first.contains("computed, stored in"), "{first}");
+    assert!(
+        first.contains("health gate at false-alarm budget 0.1: thresholds depth"),
+        "{first}"
+    );
+    assert!(first.contains("rgb-dark#0 "), "{first}");
+    let second = train("2");
+    assert!(second.contains("; read from "), "{second}");
+    // One bank file beside the decoded cache.
+    let banks: Vec<_> = fs::read_dir(&cache)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            name.contains("-bank-") && name.ends_with(".safetensors")
+        })
+        .collect();
+    assert_eq!(banks.len(), 1);
+    for seed in ["seed-1", "seed-2"] {
+        let file = dir.path().join("run").join(seed).join("fusion.safetensors");
+        for (name, len) in [
+            ("health.gate.depth.threshold", 1),
+            ("health.gate.rgb.threshold", 1),
+            ("health.gate.depth.blank_features", 5),
+            ("health.gate.depth.blank_probes", 2),
+            ("health.gate.rgb.blank_embedding", 64),
+            ("health.gate.rgb.blank_probes", 1),
+        ] {
+            let v = tensor_values(&file, name);
+            assert_eq!(v.len(), len, "{name}");
+            assert!(
+                v.iter().all(|x| x.is_finite() && x.abs() < 1e30),
+                "{name} {v:?}"
+            );
+        }
+        // A blank depth map has every pixel invalid.
+        assert_eq!(
+            tensor_values(&file, "health.gate.depth.blank_probes")[0],
+            1.0
+        );
+    }
+    // Both seeds saw the same bank: the same blank embedding and thresholds.
+    let a = dir.path().join("run/seed-1/fusion.safetensors");
+    let b = dir.path().join("run/seed-2/fusion.safetensors");
+    for name in [
+        "health.gate.rgb.blank_embedding",
+        "health.gate.rgb.threshold",
+    ] {
+        assert_eq!(tensor_values(&a, name), tensor_values(&b, name), "{name}");
+    }
+}
+
+#[test]
+fn bad_gate_settings_are_refused_with_the_field() {
+    let f = fixture();
+    let dir = tempfile::tempdir_in(&f.root).unwrap();
+    let run_dir = dir.path().join("run");
+    for (mode, head, wanted) in [
+        ("health-conditional", "gate_false_alarm = 0.7", "(0, 0.5]"),
+        ("health-conditional", "gate_false_alarm = 0.0", "(0, 0.5]"),
+        (
+            "conditional",
+            "gate_false_alarm = 0.01",
+            "health-conditional",
+        ),
+    ] {
+        let cfg = write(
+            &dir.path().join("bad.toml"),
+            &gated_toml(f, &run_dir, mode, head),
+        );
+        let out = run(FUSION, &["--config", &cfg]);
+        assert_one_line_error(&out, &["bad.toml", "head.gate_false_alarm", wanted]);
+        assert!(!run_dir.exists());
+    }
+}
+
+#[test]
+fn a_gated_head_file_without_a_gate_tensor_is_refused_naming_it() {
+    let f = fixture();
+    let dir = tempfile::tempdir_in(&f.root).unwrap();
+    let run_dir = dir.path().join("run");
+    let cfg = write(
+        &dir.path().join("gate.toml"),
+        &gated_toml(f, &run_dir, "health-conditional", "gate_false_alarm = 0.05"),
+    );
+    ok(&run(FUSION, &["--config", &cfg]));
+    let head = run_dir.join("fusion.safetensors");
+    let bytes = fs::read(&head).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    for cut_name in [
+        "health.gate.rgb.threshold",
+        "health.gate.depth.blank_features",
+    ] {
+        let kept: Vec<(String, safetensors::tensor::TensorView<'_>)> = st
+            .tensors()
+            .into_iter()
+            .filter(|(n, _)| n != cut_name)
+            .collect();
+        let cut = dir.path().join("cut.safetensors");
+        safetensors::serialize_to_file(kept, meta.metadata().clone(), &cut).unwrap();
+        let err = match fusion_core::eval::artifacts::read_head(&cut) {
+            Ok(_) => panic!("{cut_name} cut, but the head loaded"),
+            Err(e) => e.to_string(),
+        };
+        assert_eq!(err.lines().count(), 1, "{err}");
+        assert!(
+            err.contains("cut.safetensors") && err.contains(cut_name),
+            "{err}"
+        );
+    }
+}

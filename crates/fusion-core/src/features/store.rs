@@ -21,7 +21,9 @@
 //! heads that need none (every mode but `health-conditional`) and those
 //! that do share one file; they are dropped for a head that needs none. A damaged file is
 //! reported and rebuilt; a dataset changed within the last seconds (the
-//! decoded cache's "racy" rule) is not stored.
+//! decoded cache's "racy" rule) is not stored. Heads trained in parallel
+//! build one bank: a lock file `<file>.lock` (`File::lock`) lets the first
+//! build it while the others wait and then read it.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -124,6 +126,13 @@ pub fn build_stored(
     let fp = fingerprint(ds)?;
     let k = key(&fp.sha256, p, inputs, images.side, rgb_slots, depth_slots);
     let path = policy.file_for(ds, &format!("bank-{}", &k[..16]));
+    // One builder per key at a time (the pipeline trains heads in
+    // parallel): a second run waits here for the first one's file, then
+    // reads it. The OS releases the lock if the holder dies.
+    let _lock = match &path {
+        Some(path) => lock(path, notes),
+        None => None,
+    };
     if let Some(path) = &path {
         if path.exists() {
             match read(path, &k, p.probes) {
@@ -156,6 +165,32 @@ pub fn build_stored(
         }
     }
     Ok((bank, BankSource::Built(stored)))
+}
+
+/// An exclusive lock on `<path>.lock` (blocking), or `None` (with a note)
+/// where the folder cannot hold one.
+fn lock(path: &Path, notes: &mut Vec<String>) -> Option<std::fs::File> {
+    let mut name = path.as_os_str().to_owned();
+    name.push(".lock");
+    let lock_path = PathBuf::from(name);
+    let file = path
+        .parent()
+        .map_or(Ok(()), std::fs::create_dir_all)
+        .and_then(|()| {
+            std::fs::OpenOptions::new()
+                .create(true)
+                .truncate(false)
+                .write(true)
+                .open(&lock_path)
+        })
+        .and_then(|f| f.lock().map(|()| f));
+    match file {
+        Ok(f) => Some(f),
+        Err(e) => {
+            notes.push(format!("{}: {e}; bank not locked", lock_path.display()));
+            None
+        }
+    }
 }
 
 fn tensors_of(rows: &SensorRows, sensor: &str, out: &mut BTreeMap<String, Tensor>) -> Result<()> {
