@@ -482,6 +482,21 @@ mod tests {
         }
     }
 
+    /// A drive of 600 m of route in town `seed`, from 20 m in, with no turn to pass.
+    fn town_drive(seed: u64) -> EpisodeScenario {
+        EpisodeScenario {
+            start: Scenario {
+                world_seed: seed,
+                track_length_m: 600.0,
+                start_s: 20.0,
+                start_offset_m: 0.0,
+                start_speed: 7.0,
+            },
+            turn: None,
+            turn_start_s: None,
+        }
+    }
+
     /// A policy that follows the route but leaves its first junction by
     /// another street: a wrong exit, which ends the drive and is neither a
     /// lane departure nor a curb contact nor a success.
@@ -491,17 +506,7 @@ mod tests {
         let half = cfg.town.junction_half_size(&cfg.track);
         let mut checked = 0;
         for seed in 0..40u64 {
-            let scenario = EpisodeScenario {
-                start: Scenario {
-                    world_seed: seed,
-                    track_length_m: 600.0,
-                    start_s: 20.0,
-                    start_offset_m: 0.0,
-                    start_speed: 7.0,
-                },
-                turn: None,
-                turn_start_s: None,
-            };
+            let scenario = town_drive(seed);
             let mut sim = Simulator::new(cfg.clone(), Weather::ClearNoon, scenario.start);
             let Some(j) = sim
                 .world()
@@ -586,17 +591,7 @@ mod tests {
     fn departures_inside_a_junction_count_when_the_drive_ends_there() {
         let cfg = town(fusion_sim::traffic::TrafficConfig::default());
         let half = cfg.town.junction_half_size(&cfg.track);
-        let scenario = EpisodeScenario {
-            start: Scenario {
-                world_seed: 3,
-                track_length_m: 600.0,
-                start_s: 20.0,
-                start_offset_m: 0.0,
-                start_speed: 7.0,
-            },
-            turn: None,
-            turn_start_s: None,
-        };
+        let scenario = town_drive(3);
         let mut sim = Simulator::new(cfg.clone(), Weather::ClearNoon, scenario.start);
         let j = *sim
             .world()
