@@ -193,6 +193,12 @@ impl EvalConfig {
                 format!("must be a distance >= 0 m, got {}", drive.exit_margin_m),
             ));
         }
+        if !(1..=20).contains(&drive.junctions) {
+            return Err(field(
+                "closed_loop.drive.junctions",
+                format!("must be in 1..=20, got {}", drive.junctions),
+            ));
+        }
         for (i, m) in self.models.iter().enumerate() {
             if m.weights.is_empty() {
                 return Err(field(
@@ -244,8 +250,12 @@ impl EvalConfig {
 pub struct DriveConfig {
     /// Step budget (10 Hz).
     pub max_steps: u32,
-    /// Distance past the end of the turn that completes the drive, metres.
+    /// Distance past the end of the turn (in a town: of the last junction
+    /// driven through) that completes the drive, metres.
     pub exit_margin_m: f64,
+    /// In a town: how many of the route's junctions after the start a drive
+    /// goes through (all the route has, if fewer). Unused on the staircase.
+    pub junctions: u32,
 }
 
 impl Default for DriveConfig {
@@ -253,6 +263,33 @@ impl Default for DriveConfig {
         DriveConfig {
             max_steps: 200,
             exit_margin_m: 15.0,
+            junctions: 3,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A bad junction count is refused in one line naming the file and the field.
+    #[test]
+    fn a_bad_junction_count_names_the_file_and_the_field() {
+        let quick = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/quick/eval.toml");
+        let text = std::fs::read_to_string(quick).unwrap();
+        assert!(text.contains("\njunctions = 3\n"));
+        let path = Path::new("bad-eval.toml");
+        EvalConfig::parse(&text, path).unwrap();
+        for bad in ["junctions = 0", "junctions = 21"] {
+            let err = EvalConfig::parse(&text.replace("junctions = 3", bad), path)
+                .unwrap_err()
+                .to_string();
+            assert!(!err.contains('\n'), "{err}");
+            assert!(err.contains("bad-eval.toml"), "{err}");
+            assert!(err.contains("closed_loop.drive.junctions"), "{err}");
+        }
+        // Left out, it takes the documented default.
+        let default = EvalConfig::parse(&text.replace("junctions = 3\n", ""), path).unwrap();
+        assert_eq!(default.closed_loop.drive.junctions, 3);
     }
 }
