@@ -5,13 +5,14 @@
 //! `x [B, Ci, H, W]`, `weight [Co, Ci, k, k]`, `bias [Co]` ->
 //! `y [B, Co, Ho, Wo]`, `Ho = (H + 2p - k) / s + 1`; `y = relu?(conv(x) + bias)`.
 //!
-//! Kernel, per sample (samples split over the threads, [`super::cpu::par_ranges_mut`]):
+//! Kernel, per sample (samples in fixed groups that the threads take, [`super::cpu::par_ranges_mut`]):
 //! forward `col = im2col(x_b)` `[Ci k k, Ho Wo]`, `y_b = W [Co, Ci k k] col + bias`
 //! (one GEMM, bias pre-filled into the output), ReLU in place.
 //! Backward in one pass from the saved output: `g = grad * (y > 0)`,
 //! `db += rowsum(g)`, `dW += g col^T`, and only when `x` is part of the graph
 //! (not for a first layer fed with plain data) `dx_b = col2im(W^T g)`. dW and
-//! db are reduced over per-thread partials. `col` lives in a per-thread scratch
+//! db are reduced over per-group partials, added in group order (the same
+//! bits for any thread count). `col` lives in a per-thread scratch
 //! buffer, re-made in the backward rather than kept from the forward.
 //!
 //! [`conv2d`] falls back to candle's own ops for other devices and dtypes.
@@ -314,12 +315,12 @@ impl CustomOp3 for Conv2dBackward {
         let (kk, per_in, per_out) = (d.g.rows(), sample.in_len(), sample.out_len());
         let dx_len = if self.need_dx { d.b * per_in } else { 0 };
         let dw_len = sample.weight_len();
-        // One dx part per range of samples; each returns its dW/db partial.
+        // One dx part per group of samples; each returns its dW/db partial.
         let dx_per = if self.need_dx { per_in } else { 0 };
         let (mut out, partials) = par_zeroed(d.b, dx_per, dw_len + d.co, |range, dx_chunk| {
             let mut acc = vec![0.0f32; dw_len + d.co];
             let (dw, db) = acc.split_at_mut(dw_len);
-            // dW^T [kk, Co], transposed into dW once per range.
+            // dW^T [kk, Co], transposed into dW once per group.
             let mut dwt = vec![0.0f32; dw_len];
             for (j, i) in range.enumerate() {
                 let o = i * per_out..(i + 1) * per_out;

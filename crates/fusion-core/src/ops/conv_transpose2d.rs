@@ -316,7 +316,7 @@ impl CustomOp3 for ConvTranspose2dBackward {
         let (mut out, partials) = par_zeroed(d.b, dx_per, dw_len + co, |range, dx_chunk| {
             let mut acc = vec![0.0f32; dw_len + co];
             let (dw, db) = acc.split_at_mut(dw_len);
-            // dW^T [Co k k, Ci], transposed into dW once per range.
+            // dW^T [Co k k, Ci], transposed into dW once per group.
             let mut dwt = vec![0.0f32; dw_len];
             for (j, i) in range.enumerate() {
                 let o = i * per_out..(i + 1) * per_out;

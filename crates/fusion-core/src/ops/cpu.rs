@@ -1,5 +1,6 @@
 //! Glue shared by the CPU convolution kernels: contiguous f32 views of candle
-//! storages, per-thread scratch buffers, and the batch split over rayon's threads.
+//! storages, per-thread scratch buffers, and the batch cut into fixed groups
+//! that rayon's threads take.
 
 use std::cell::RefCell;
 use std::mem::MaybeUninit;
@@ -107,27 +108,45 @@ pub fn with_scratch<R, const N: usize>(
     r
 }
 
-/// Threads the kernels split their work over: rayon's global pool
+/// Threads the kernels' groups of work run on: rayon's global pool
 /// (`RAYON_NUM_THREADS`). Tried and measured worse: candle's own barrier
 /// pool, whose threads spin instead of sleeping while they wait (on a loaded
 /// 2-core machine the depth step at 2 threads ran at half the speed;
-/// docs/performance.md).
+/// docs/performance.md). The thread count decides only which thread runs
+/// which group, never what a group computes ([`groups`]).
 pub fn pool_threads() -> usize {
     rayon::current_num_threads()
 }
 
-/// Splits `0..n` samples into at most one contiguous range per pool thread.
+/// Samples (or planes) per group of work of the per-sample kernels: the unit
+/// whose partial sums (a conv layer's `dW`, a loss) are kept and then added
+/// in group order, so a result is the same bits for any thread count.
+///
+/// A design choice: 4 keeps the ci seg batch of 8 on 2 groups (2 threads
+/// busy) and cuts a batch of 32 into 8, so that work stealing can move an
+/// eighth of a step off a slowed vCPU; each group costs one zeroed partial
+/// of the layer's weight gradient and one add of it (the seg net's convs:
+/// 0.35M values, about 1.4 MB, per group).
+pub const SAMPLES_PER_GROUP: usize = 4;
+
+/// `0..n` cut into consecutive groups of `size` items (the last one may be
+/// shorter): the same groups whatever the thread count.
+pub fn groups(n: usize, size: usize) -> Vec<Range<usize>> {
+    let size = size.max(1);
+    (0..n).step_by(size).map(|a| a..(a + size).min(n)).collect()
+}
+
+/// `0..n` samples in groups of [`SAMPLES_PER_GROUP`].
 pub fn batch_ranges(n: usize) -> Vec<Range<usize>> {
-    let parts = pool_threads().clamp(1, n.max(1));
-    let per = n.div_ceil(parts).max(1);
-    (0..n).step_by(per).map(|a| a..(a + per).min(n)).collect()
+    groups(n, SAMPLES_PER_GROUP)
 }
 
 /// Outputs smaller than this (elements) are filled on the calling thread.
 pub const SERIAL_BELOW: usize = 1 << 15;
 
-/// Runs `f` on each range of [`batch_ranges`]`(n)` in parallel; the results
-/// come back in range order (so reductions over them are deterministic).
+/// Runs `f` on each group of [`batch_ranges`]`(n)` in parallel; the results
+/// come back in group order (so reductions over them do not depend on the
+/// thread count).
 pub fn par_ranges<T: Send>(n: usize, f: impl Fn(Range<usize>) -> T + Sync) -> Vec<T> {
     par_ranges_mut::<T, u8>(n, &mut [], 0, |r, _| f(r))
 }
@@ -155,10 +174,14 @@ pub fn add_into(acc: &mut [f32], v: &[f32]) {
     }
 }
 
-/// As [`par_ranges`], with each range's own part of `out` (`per` elements per
+/// As [`par_ranges`], with each group's own part of `out` (`per` elements per
 /// item, `out.len() >= n * per`; `per = 0` gives empty parts). A single
-/// range, or fewer than [`SERIAL_BELOW`] output elements in all (with `per >
-/// 0`), runs on the calling thread, range by range.
+/// group, or fewer than [`SERIAL_BELOW`] output elements in all (with `per >
+/// 0`), runs on the calling thread, group by group.
+///
+/// The groups are scheduled dynamically: each is a job of its own that any
+/// idle thread can steal (`with_max_len(1)`), so a thread slowed by another
+/// process takes fewer groups instead of stalling the step.
 pub fn par_ranges_mut<T: Send, E: Send>(
     n: usize,
     out: &mut [E],
@@ -177,16 +200,27 @@ pub fn par_ranges_mut<T: Send, E: Send>(
             .map(|(r, p)| f(r, p))
             .collect();
     }
+    par_groups(ranges, parts, f)
+}
+
+/// `f` on each `(range, part)` pair, one stealable job per pair; the results
+/// in the pairs' order.
+pub fn par_groups<T: Send, P: Send>(
+    ranges: Vec<Range<usize>>,
+    parts: Vec<P>,
+    f: impl Fn(Range<usize>, P) -> T + Sync,
+) -> Vec<T> {
     use rayon::prelude::*;
     ranges
         .into_par_iter()
         .zip(parts.into_par_iter())
+        .with_max_len(1)
         .map(|(r, p)| f(r, p))
         .collect()
 }
 
 /// A new vector of `n * per` zeros (`E::default()`) on which `f` runs as in
-/// [`par_ranges_mut`], each thread zeroing its own part first: a `vec![0.0;
+/// [`par_ranges_mut`], each group zeroing its own part first: a `vec![0.0;
 /// ..]` would have the calling thread `memset` the whole output while the
 /// other threads wait (5% of the seg step's samples at 2 threads). Capacity
 /// for `extra` more elements is reserved, for a caller that appends a tail.
@@ -421,11 +455,32 @@ mod tests {
     }
 
     #[test]
-    fn batch_ranges_cover_every_sample_once() {
+    fn batch_ranges_cover_every_sample_once_in_fixed_groups() {
         for n in [0, 1, 2, 3, 7, 32] {
             let r = batch_ranges(n);
+            assert!(r.iter().all(|g| g.len() == SAMPLES_PER_GROUP || g.end == n));
             let all: Vec<usize> = r.into_iter().flatten().collect();
             assert_eq!(all, (0..n).collect::<Vec<_>>());
+        }
+    }
+
+    #[test]
+    fn groups_and_their_sums_do_not_depend_on_the_thread_count() {
+        let v: Vec<f32> = (0..1000).map(|i| (i as f32 * 0.37).sin() * 1e3).collect();
+        let sum_on = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("a pool");
+            pool.install(|| {
+                assert_eq!(batch_ranges(33), groups(33, SAMPLES_PER_GROUP));
+                let parts = par_ranges(v.len(), |r| v[r].iter().sum::<f32>());
+                parts.iter().sum::<f32>().to_bits()
+            })
+        };
+        let one = sum_on(1);
+        for threads in [2, 3, 16] {
+            assert_eq!(sum_on(threads), one, "{threads} threads");
         }
     }
 

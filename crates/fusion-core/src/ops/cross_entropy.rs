@@ -13,8 +13,9 @@
 //! once) and keeps it for `bwd`, which hands it over (scaled if `g != 1`);
 //! otherwise `bwd` makes it in a pass of its own. Both directions walk a
 //! sample's pixels in blocks, channel-outer (channel planes are contiguous),
-//! with per-pixel max and sum vectors for the block; samples are split over
-//! the threads ([`super::cpu::par_ranges`]), partial sums added in a fixed order.
+//! with per-pixel max and sum vectors for the block; samples are cut into
+//! fixed groups the threads take ([`super::cpu::par_ranges`]), partial sums
+//! added in group order.
 //!
 //! [`crate::train::pixel_cross_entropy`] validates the arguments and picks this
 //! op or the stock candle ops.

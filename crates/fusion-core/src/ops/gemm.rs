@@ -111,20 +111,31 @@ pub fn matmul(dst: &mut [f32], lhs: Mat<'_>, rhs: Mat<'_>, accumulate: bool) {
     }
 }
 
-/// As [`matmul`], with the rows of `dst` split over the pool's threads: for
-/// products that pay for waking them (the seg step's dense layers, about
-/// 17M multiply-adds each at batch 32), unlike the convolutions' per-sample
-/// products, which the callers split by sample instead.
+/// Row groups of [`par_matmul`]: a product is cut into at most this many
+/// pieces of at least [`MIN_ROWS_PER_GROUP`] rows, by its row count alone, so
+/// that every element is computed by the same `gemm` call shape whatever the
+/// thread count (`gemm` picks its blocking from the call's sizes). A design
+/// choice: 4 pieces let work stealing balance 2 threads, and each piece
+/// repacks the right-hand matrix (the seg step's 2 MB dense weights), so
+/// more pieces cost more packing.
+pub const ROW_GROUPS: usize = 4;
+/// The fewest rows of one [`par_matmul`] piece (a batch of 8 still splits in 4).
+pub const MIN_ROWS_PER_GROUP: usize = 2;
+
+/// As [`matmul`], with the rows of `dst` cut into fixed groups
+/// ([`ROW_GROUPS`]) that the pool's threads take: for products that pay for
+/// waking them (the seg step's dense layers, about 17M multiply-adds each
+/// at batch 32), unlike the convolutions' per-sample products, which the
+/// callers split by sample instead.
 pub fn par_matmul(dst: &mut [f32], lhs: Mat<'_>, rhs: Mat<'_>, accumulate: bool) {
-    use rayon::prelude::*;
     let (m, n) = (lhs.m, rhs.n);
     assert!(dst.len() >= m * n, "gemm: dst {} < {m}x{n}", dst.len());
-    let ranges = super::cpu::batch_ranges(m);
+    let size = m.div_ceil(ROW_GROUPS).max(MIN_ROWS_PER_GROUP);
+    let ranges = super::cpu::groups(m, size);
     let parts = super::cpu::split_by_ranges(&mut dst[..m * n], &ranges, n);
-    ranges
-        .into_par_iter()
-        .zip(parts)
-        .for_each(|(r, part)| matmul(part, lhs.row_range(r), rhs, accumulate));
+    super::cpu::par_groups(ranges, parts, |r, part| {
+        matmul(part, lhs.row_range(r), rhs, accumulate)
+    });
 }
 
 #[cfg(test)]

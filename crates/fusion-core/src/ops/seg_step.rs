@@ -6,12 +6,14 @@
 //! is a barrier (both threads wait for the slower one, then for the serial
 //! graph work between ops), every node's gradient is a fresh zeroed tensor
 //! that candle adds into, and each activation makes a round trip through
-//! memory between ops. Here each thread takes its share of the batch through
-//! the whole encoder, and later through the whole decoder, loss and decoder
-//! backward, one sample at a time, so a sample's activations stay in cache
-//! and the threads meet only around the two dense layers.
+//! memory between ops. Here the batch is cut into fixed groups of samples
+//! ([`super::cpu::SAMPLES_PER_GROUP`]) that the threads take one at a time
+//! (work stealing), each group going through the whole encoder, and later
+//! through the whole decoder, loss and decoder backward, one sample at a
+//! time, so a sample's activations stay in cache and the threads meet only
+//! around the two dense layers.
 //!
-//! Phases, for a batch of `B` samples (`T` = the pool's threads):
+//! Phases, for a batch of `B` samples:
 //!
 //! 1. per sample (in parallel): encoder convs, activations kept for step 5;
 //! 2. the dense layers for the whole batch (`z = f W_e^T + b_e`,
@@ -22,8 +24,9 @@
 //! 4. the dense layers' backward for the whole batch;
 //! 5. per sample (in parallel): encoder backward (no input gradient for the
 //!    first layer: it is fed with data);
-//! 6. per-thread weight-gradient partials added in range order, so that a
-//!    run is deterministic for a given thread count.
+//! 6. per-group weight-gradient partials added in group order, so that a
+//!    run gives the same bits for any thread count (the dense layers' GEMMs
+//!    are cut into fixed row groups too, [`super::gemm::par_matmul`]).
 //!
 //! The per-sample kernels are the ones the conv ops run
 //! ([`ConvSample`], [`ConvTransposeSample`], [`ce_sample`]), so the step
@@ -87,7 +90,7 @@ impl std::fmt::Display for ShapeError {
 
 impl std::error::Error for ShapeError {}
 
-/// Per-thread gradient partials of a list of layers: `(dW^T, db)` each,
+/// Per-group gradient partials of a list of layers: `(dW^T, db)` each,
 /// `dW^T` as the per-sample kernels accumulate it.
 type Partials = Vec<(Vec<f32>, Vec<f32>)>;
 
@@ -265,7 +268,7 @@ pub fn seg_loss_and_grads(
         partial
     });
 
-    // 6. Partials in range order; dW^T back to dW.
+    // 6. Partials in group order; dW^T back to dW.
     let (nll, dec_parts): (Vec<f64>, Vec<Partials>) = decoded.into_iter().unzip();
     let nll: f64 = nll.iter().sum();
     let conv_grads = encoder.reduce(encoded);
@@ -365,7 +368,7 @@ impl<'l, 'a, S: SampleKernel> Chain<'l, 'a, S> {
         lens.map(|(w, b)| (vec![0f32; w], vec![0f32; b])).collect()
     }
 
-    /// Adds the threads' partials in order and transposes each `dW^T` into `dW`.
+    /// Adds the groups' partials in order and transposes each `dW^T` into `dW`.
     fn reduce(&self, parts: Vec<Partials>) -> Partials {
         let mut parts = parts.into_iter();
         let mut sum = parts.next().unwrap_or_default();
