@@ -2,12 +2,15 @@
 # CI's thread-count check: the ci profile's outputs must be the same bits at
 # any thread count (docs/performance.md, "Determinism"). Takes the run that
 # scripts/ci-regression.sh left in runs/ci as the reference, reruns the whole
-# ci pipeline at each given RAYON_NUM_THREADS (the one thread-count knob the
-# binaries read: fusion_core::runtime) and requires every file of runs/ci to
-# be identical: weights, configs, report.json, report.md, the CSVs and
-# the figures; metrics.json and the checkpoints' training history too, less
-# their wall-clock fields (seconds, samples_per_s, feature_extraction_s).
-# About 20 s per count on the 2-core CI machine.
+# ci pipeline at each given thread count n and requires every file of
+# runs/ci to be identical. The thread knobs, each set to n: RAYON_NUM_THREADS
+# (the one count the binaries read: fusion_core::runtime) for every stage,
+# FUSION_HEAD_THREADS (scripts/pipeline.sh: the fusion heads' count, else 1)
+# and FUSION_JOBS (the heads trained at once). Compared: weights, configs,
+# report.json, report.md, the CSVs and the figures; metrics.json and the
+# checkpoints' training history too, less their wall-clock fields (seconds,
+# samples_per_s, feature_extraction_s). About 20 s per count on the 2-core
+# CI machine.
 #
 #   scripts/ci-threads.sh          counts 1 and 3 against runs/ci
 #   scripts/ci-threads.sh 1 2 16   the counts given
@@ -24,7 +27,8 @@ cp -r runs/ci "$ref"
 
 # Compares two run trees: the same files, the same bytes, except for the
 # wall-clock fields of JSON files and of the JSON strings in a safetensors
-# header's metadata (a checkpoint's training history). Prints what differs.
+# header's metadata (a checkpoint's training history); the heads' logs
+# (logs/, progress lines with timings) are left out. Prints what differs.
 compare() {
   python3 - "$1" "$2" <<'PY'
 import json, pathlib, struct, sys
@@ -53,7 +57,9 @@ def content(path):
     return b
 
 a, b = (pathlib.Path(p) for p in sys.argv[1:3])
-files = lambda root: sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
+def files(root):
+    found = (str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
+    return sorted(f for f in found if not f.startswith("logs/"))
 fa, fb = files(a), files(b)
 bad = [f"only in one run: {f}" for f in sorted(set(fa) ^ set(fb))]
 bad += [f"differs: {f}" for f in fa if f in fb and content(a / f) != content(b / f)]
@@ -65,7 +71,7 @@ PY
 failed=0
 for n in "${counts[@]}"; do
   echo "== ci pipeline at RAYON_NUM_THREADS=$n =="
-  RAYON_NUM_THREADS=$n scripts/pipeline.sh ci --force >"runs/ci-threads-$n.log" 2>&1 \
+  RAYON_NUM_THREADS=$n FUSION_HEAD_THREADS=$n FUSION_JOBS=$n scripts/pipeline.sh ci --force >"runs/ci-threads-$n.log" 2>&1 \
     || { echo "error: the pipeline failed at $n threads (runs/ci-threads-$n.log)" >&2; exit 1; }
   compare "$ref" runs/ci || failed=1
 done

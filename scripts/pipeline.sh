@@ -49,19 +49,21 @@ stage depth-train
 # Stage 3: every fusion head of the profile, on the frozen producers, with
 # each seed of the ablation (into <run_dir>/seed-N). The heads are
 # independent and small (a thread pool of two mostly waits on them), so they
-# run FUSION_JOBS at a time (default: one per core), each on one thread;
-# their results do not depend on the thread count (docs/performance.md).
+# run FUSION_JOBS at a time (default: one per core), each on
+# FUSION_HEAD_THREADS threads (default one); their results do not depend on
+# either (docs/performance.md, "Determinism"; scripts/ci-threads.sh checks).
 # Each head's output goes to runs/<profile>/logs/; a failed head stops the
 # pipeline once the running ones are done, with the end of its log shown.
 case "$profile" in ci) seeds="1";; *) seeds="1 2 3";; esac
 jobs_at_once="${FUSION_JOBS:-$(nproc)}"
+head_threads="${FUSION_HEAD_THREADS:-1}"
 logs="runs/$profile/logs"
 mkdir -p "$logs"
 stage "fusion-train: $(ls "$configs"/fusion-*.toml | wc -l) heads x seeds $seeds, $jobs_at_once at a time"
 failed=0
 running=0
 run_head() {  # cfg seed name
-  if RAYON_NUM_THREADS=1 "$bin/fusion-train" --config "$1" --seed "$2" --reuse > "$logs/$3.log" 2>&1; then
+  if RAYON_NUM_THREADS="$head_threads" "$bin/fusion-train" --config "$1" --seed "$2" --reuse > "$logs/$3.log" 2>&1; then
     echo "  $3: $(grep -h 'best epoch\|up to date' "$logs/$3.log" | tail -1 | sed 's/^fusion *//') ($(( $(date +%s) - started )) s)"
   else
     echo "  $3: FAILED; the end of $logs/$3.log:" >&2

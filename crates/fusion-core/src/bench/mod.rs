@@ -27,6 +27,7 @@
 pub mod epoch;
 pub mod export;
 pub mod report;
+pub mod roofline;
 pub mod serve;
 pub mod timing;
 pub mod workloads;

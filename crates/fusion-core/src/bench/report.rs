@@ -131,6 +131,10 @@ pub struct ThreadRun {
     /// The policy server's round trips (absent for torch).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub serve: Vec<ServeLatency>,
+    /// The machine's measured FMA peak at this thread count (absent for
+    /// torch, and on a CPU without FMA).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub peak: Option<super::roofline::Peak>,
 }
 
 /// The machine the numbers come from.
@@ -185,24 +189,44 @@ impl BenchReport {
             "machine: {} ({} logical CPUs)",
             self.machine.cpu, self.machine.logical_cpus
         );
+        for run in &self.runs {
+            if let Some(p) = &run.peak {
+                let _ = writeln!(
+                    s,
+                    "FP32 FMA peak ({}-lane, measured): {:.1} GFLOP/s on 1 thread, {:.1} on {}",
+                    p.lanes, p.one_thread_gflops, p.all_threads_gflops, p.threads
+                );
+            }
+        }
         let _ = writeln!(
             s,
-            "{:<8} {:>8} {:>6} {:>8} {:>12} {:>12} {:>10}",
-            "stage", "kernels", "batch", "threads", "samples/s", "step ms", "steps"
+            "{:<8} {:>8} {:>6} {:>8} {:>12} {:>12} {:>10} {:>9} {:>8}",
+            "stage",
+            "kernels",
+            "batch",
+            "threads",
+            "samples/s",
+            "step ms",
+            "steps",
+            "GFLOP/s",
+            "of peak"
         );
         for stage in Stage::TRAIN {
             for run in &self.runs {
                 for c in run.cells.iter().filter(|c| c.stage == stage) {
+                    let (gflops, of_peak) = roofline_columns(c, run.peak.as_ref());
                     let _ = writeln!(
                         s,
-                        "{:<8} {:>8} {:>6} {:>8} {:>12.1} {:>12.2} {:>10}",
+                        "{:<8} {:>8} {:>6} {:>8} {:>12.1} {:>12.2} {:>10} {:>9} {:>8}",
                         stage.name(),
                         kernels_name(run),
                         c.batch,
                         c.threads,
                         c.samples_per_s,
                         c.step_ms_median,
-                        c.steps
+                        c.steps,
+                        gflops,
+                        of_peak
                     );
                 }
             }
@@ -255,6 +279,20 @@ impl BenchReport {
         }
         s
     }
+}
+
+/// A training cell's achieved GFLOP/s (its counted FLOPs over the median
+/// step, `super::roofline::train_step_flops`) and that as a share of the
+/// run's measured peak; `-` where either is unknown.
+fn roofline_columns(c: &CellResult, peak: Option<&super::roofline::Peak>) -> (String, String) {
+    let Some(flops) = super::roofline::train_step_flops(c.stage, c.batch) else {
+        return ("-".into(), "-".into());
+    };
+    let gflops = flops / (c.step_ms_median * 1e-3) / 1e9;
+    let of_peak = peak.map_or("-".into(), |p| {
+        format!("{:.1}%", 100.0 * gflops / p.all_threads_gflops)
+    });
+    (format!("{gflops:.1}"), of_peak)
 }
 
 fn kernels_name(run: &ThreadRun) -> &'static str {

@@ -49,7 +49,7 @@ pub fn class_ids(rng: &mut Rng, b: usize) -> Result<Tensor> {
     Ok(Tensor::from_vec(v, (b, SIDE, SIDE), &Device::Cpu)?)
 }
 
-fn seg_config(kernels: Kernels) -> SegNetConfig {
+pub(crate) fn seg_config(kernels: Kernels) -> SegNetConfig {
     SegNetConfig {
         n_classes: N_CLASSES,
         kernels,
@@ -57,7 +57,7 @@ fn seg_config(kernels: Kernels) -> SegNetConfig {
     }
 }
 
-fn depth_config(kernels: Kernels) -> DepthNetConfig {
+pub(crate) fn depth_config(kernels: Kernels) -> DepthNetConfig {
     DepthNetConfig {
         kernels,
         ..Default::default()
@@ -215,5 +215,6 @@ pub fn run_all(
         latency,
         // The policy server's round trips: filled in by `bench::run_worker`.
         serve: Vec::new(),
+        peak: super::roofline::measure_peak(threads),
     })
 }

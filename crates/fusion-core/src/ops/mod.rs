@@ -9,6 +9,8 @@
 //!   and its gradient, each in one pass (`crate::train::pixel_cross_entropy`).
 //!
 //! - [`adamw`]: the optimiser's fused in-place moment and weight updates.
+//! - [`peak`]: the FMA loop that measures the machine's FP32 peak (the
+//!   roofline of `crate::bench::roofline`).
 //!
 //! Which convolution kernels the models use is [`Kernels`], a key of their
 //! configs (docs/performance.md has the measured difference).
@@ -25,6 +27,7 @@ pub mod cross_entropy;
 pub mod gemm;
 pub mod im2col;
 pub mod maxpool;
+pub mod peak;
 pub mod seg_step;
 pub(crate) mod simd;
 
