@@ -63,6 +63,10 @@ pub struct CellResult {
     pub total_s: f64,
     pub step_ms_median: f64,
     pub step_ms_p90: f64,
+    /// The step's FLOPs as `super::workloads::train_step_flops` counts them
+    /// (absent for torch and for uncounted stages).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub flops_per_step: Option<f64>,
 }
 
 impl CellResult {
@@ -77,6 +81,7 @@ impl CellResult {
             total_s: t.total_s,
             step_ms_median: t.quantile(0.5) * 1e3,
             step_ms_p90: t.quantile(0.9) * 1e3,
+            flops_per_step: None,
         }
     }
 }
@@ -282,10 +287,10 @@ impl BenchReport {
 }
 
 /// A training cell's achieved GFLOP/s (its counted FLOPs over the median
-/// step, `super::roofline::train_step_flops`) and that as a share of the
-/// run's measured peak; `-` where either is unknown.
+/// step) and that as a share of the run's measured peak; `-` where either
+/// is unknown.
 fn roofline_columns(c: &CellResult, peak: Option<&super::roofline::Peak>) -> (String, String) {
-    let Some(flops) = super::roofline::train_step_flops(c.stage, c.batch) else {
+    let Some(flops) = c.flops_per_step else {
         return ("-".into(), "-".into());
     };
     let gflops = flops / (c.step_ms_median * 1e-3) / 1e9;

@@ -8,7 +8,6 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use super::report::Stage;
 use crate::models::{DepthNetConfig, SegNetConfig};
 
 /// The measured FMA peak at one thread count.
@@ -64,22 +63,12 @@ fn conv_macs(c_in: usize, c_out: usize, k: usize, pixels: usize) -> f64 {
     (c_in * c_out * k * k * pixels) as f64
 }
 
-/// FLOPs of one training step at batch `b` (forward, backward, no optimiser),
+/// FLOPs of one training sample (forward, backward, no optimiser),
 /// counting the GEMM work only: 2 per multiply-add, the forward once, the
 /// backward twice (weight gradient and input gradient), less the input
 /// gradient of a first layer fed with data. The element-wise passes (ReLU,
 /// pools, loss, AdamW) are left out: they are memory-bound, not FMA-bound.
-/// `None` for a stage this does not count (the fusion head, latencies).
-pub fn train_step_flops(stage: Stage, b: usize) -> Option<f64> {
-    let per_sample = match stage {
-        Stage::Seg => seg_flops(&super::workloads::seg_config(Default::default())),
-        Stage::Depth => depth_flops(&super::workloads::depth_config(Default::default()))?,
-        Stage::Fusion | Stage::FusionInfer | Stage::Serve => return None,
-    };
-    Some(per_sample * b as f64)
-}
-
-/// One sample of [`train_step_flops`] for the seg net (docs/models.md: convs
+/// This one for the seg net (docs/models.md: convs
 /// k4 s2 p1 halving the side, two dense layers, mirrored transposed convs).
 pub fn seg_flops(cfg: &SegNetConfig) -> f64 {
     use crate::models::seg_net::{KERNEL, STRIDE};
@@ -106,7 +95,7 @@ pub fn seg_flops(cfg: &SegNetConfig) -> f64 {
     2.0 * (3.0 * fwd - first)
 }
 
-/// One sample of [`train_step_flops`] for the depth net (docs/models.md:
+/// One sample's FLOPs as [`seg_flops`] counts them, for the depth net (docs/models.md:
 /// three convs, no padding, each followed by a max-pool; two dense layers).
 /// `None` when the sizes do not fit.
 pub fn depth_flops(cfg: &DepthNetConfig) -> Option<f64> {
@@ -161,8 +150,6 @@ mod tests {
         let macs = 25 * (5 * 62 * 62 + 25 * 14 * 14 + 25 * 2 * 2) + 5 * 10 + 10;
         let want = 2.0 * (3.0 * macs as f64 - (25 * 5 * 62 * 62) as f64);
         assert_eq!(depth_flops(&DepthNetConfig::default()), Some(want));
-        assert_eq!(train_step_flops(Stage::Seg, 4), Some(4.0 * seg_flops(&cfg)));
-        assert_eq!(train_step_flops(Stage::Fusion, 4), None);
     }
 
     #[test]

@@ -49,7 +49,7 @@ pub fn class_ids(rng: &mut Rng, b: usize) -> Result<Tensor> {
     Ok(Tensor::from_vec(v, (b, SIDE, SIDE), &Device::Cpu)?)
 }
 
-pub(crate) fn seg_config(kernels: Kernels) -> SegNetConfig {
+fn seg_config(kernels: Kernels) -> SegNetConfig {
     SegNetConfig {
         n_classes: N_CLASSES,
         kernels,
@@ -57,11 +57,23 @@ pub(crate) fn seg_config(kernels: Kernels) -> SegNetConfig {
     }
 }
 
-pub(crate) fn depth_config(kernels: Kernels) -> DepthNetConfig {
+fn depth_config(kernels: Kernels) -> DepthNetConfig {
     DepthNetConfig {
         kernels,
         ..Default::default()
     }
+}
+
+/// FLOPs of one training step of `stage` at batch `b` on the bench's
+/// models ([`super::roofline::seg_flops`]); `None` for a stage that is not
+/// counted (the fusion head).
+pub fn train_step_flops(stage: Stage, b: usize) -> Option<f64> {
+    let per_sample = match stage {
+        Stage::Seg => super::roofline::seg_flops(&seg_config(Kernels::default())),
+        Stage::Depth => super::roofline::depth_flops(&depth_config(Kernels::default()))?,
+        Stage::Fusion | Stage::FusionInfer | Stage::Serve => return None,
+    };
+    Some(per_sample * b as f64)
 }
 
 /// A training step: forward + loss + backward + AdamW step; returns the loss.
@@ -168,7 +180,8 @@ pub fn run_all(
             let t = measure(options.warmup, options.seconds, options.min_steps, || {
                 step().map(|_| ())
             })?;
-            let cell = CellResult::from_timing(stage, b, threads, &t);
+            let mut cell = CellResult::from_timing(stage, b, threads, &t);
+            cell.flops_per_step = train_step_flops(stage, b);
             reporter.status(format!(
                 "  {:<8} {kernels:?} batch {:>4}  threads {threads}  {:>9.1} samples/s  ({} steps)",
                 stage.name(),
