@@ -108,16 +108,6 @@ pub fn with_scratch<R, const N: usize>(
     r
 }
 
-/// Threads the kernels' groups of work run on: rayon's global pool
-/// (`RAYON_NUM_THREADS`). Tried and measured worse: candle's own barrier
-/// pool, whose threads spin instead of sleeping while they wait (on a loaded
-/// 2-core machine the depth step at 2 threads ran at half the speed;
-/// docs/performance.md). The thread count decides only which thread runs
-/// which group, never what a group computes ([`groups`]).
-pub fn pool_threads() -> usize {
-    rayon::current_num_threads()
-}
-
 /// Samples (or planes) per group of work of the per-sample kernels: the unit
 /// whose partial sums (a conv layer's `dW`, a loss) are kept and then added
 /// in group order, so a result is the same bits for any thread count.
@@ -203,8 +193,13 @@ pub fn par_ranges_mut<T: Send, E: Send>(
     par_groups(ranges, parts, f)
 }
 
-/// `f` on each `(range, part)` pair, one stealable job per pair; the results
-/// in the pairs' order.
+/// `f` on each `(range, part)` pair, one stealable job per pair of rayon's
+/// global pool (`RAYON_NUM_THREADS`); the results in the pairs' order. The
+/// thread count decides only which thread runs which group, never what a
+/// group computes. Tried and measured worse: candle's own barrier pool,
+/// whose threads spin instead of sleeping while they wait (on a loaded
+/// 2-core machine the depth step at 2 threads ran at half the speed;
+/// docs/performance.md).
 pub fn par_groups<T: Send, P: Send>(
     ranges: Vec<Range<usize>>,
     parts: Vec<P>,
