@@ -9,7 +9,7 @@
 # and FUSION_JOBS (the heads trained at once). Compared: weights, configs,
 # report.json, report.md, the CSVs and the figures; metrics.json and the
 # checkpoints' training history too, less their wall-clock fields (seconds,
-# samples_per_s, feature_extraction_s). About 20 s per count on the 2-core
+# samples_per_s, feature_extraction_s). 9-20 s per count on the 2-core
 # CI machine.
 #
 #   scripts/ci-threads.sh          counts 1 and 3 against runs/ci
