@@ -9,8 +9,9 @@
 # and FUSION_JOBS (the heads trained at once). Compared: weights, configs,
 # report.json, report.md, the CSVs and the figures; metrics.json and the
 # checkpoints' training history too, less their wall-clock fields (seconds,
-# samples_per_s, feature_extraction_s). 9-20 s per count on the 2-core
-# CI machine.
+# samples_per_s, feature_extraction_s). The caches (runs/cache) are the
+# reference run's (docs/performance.md, "Determinism", on fresh caches).
+# 9-20 s per count on the 2-core CI machine.
 #
 #   scripts/ci-threads.sh          counts 1 and 3 against runs/ci
 #   scripts/ci-threads.sh 1 2 16   the counts given
