@@ -63,6 +63,10 @@ pub struct CellResult {
     pub total_s: f64,
     pub step_ms_median: f64,
     pub step_ms_p90: f64,
+    /// The step's FLOPs as `super::workloads::train_step_flops` counts them
+    /// (absent for torch and for uncounted stages).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub flops_per_step: Option<f64>,
 }
 
 impl CellResult {
@@ -77,6 +81,7 @@ impl CellResult {
             total_s: t.total_s,
             step_ms_median: t.quantile(0.5) * 1e3,
             step_ms_p90: t.quantile(0.9) * 1e3,
+            flops_per_step: None,
         }
     }
 }
@@ -131,6 +136,10 @@ pub struct ThreadRun {
     /// The policy server's round trips (absent for torch).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub serve: Vec<ServeLatency>,
+    /// The machine's measured FMA peak at this thread count (absent for
+    /// torch, and on a CPU without FMA).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub peak: Option<super::roofline::Peak>,
 }
 
 /// The machine the numbers come from.
@@ -185,24 +194,44 @@ impl BenchReport {
             "machine: {} ({} logical CPUs)",
             self.machine.cpu, self.machine.logical_cpus
         );
+        for run in &self.runs {
+            if let Some(p) = &run.peak {
+                let _ = writeln!(
+                    s,
+                    "FP32 FMA peak ({}-lane, measured): {:.1} GFLOP/s on 1 thread, {:.1} on {}",
+                    p.lanes, p.one_thread_gflops, p.all_threads_gflops, p.threads
+                );
+            }
+        }
         let _ = writeln!(
             s,
-            "{:<8} {:>8} {:>6} {:>8} {:>12} {:>12} {:>10}",
-            "stage", "kernels", "batch", "threads", "samples/s", "step ms", "steps"
+            "{:<8} {:>8} {:>6} {:>8} {:>12} {:>12} {:>10} {:>9} {:>8}",
+            "stage",
+            "kernels",
+            "batch",
+            "threads",
+            "samples/s",
+            "step ms",
+            "steps",
+            "GFLOP/s",
+            "of peak"
         );
         for stage in Stage::TRAIN {
             for run in &self.runs {
                 for c in run.cells.iter().filter(|c| c.stage == stage) {
+                    let (gflops, of_peak) = roofline_columns(c, run.peak.as_ref());
                     let _ = writeln!(
                         s,
-                        "{:<8} {:>8} {:>6} {:>8} {:>12.1} {:>12.2} {:>10}",
+                        "{:<8} {:>8} {:>6} {:>8} {:>12.1} {:>12.2} {:>10} {:>9} {:>8}",
                         stage.name(),
                         kernels_name(run),
                         c.batch,
                         c.threads,
                         c.samples_per_s,
                         c.step_ms_median,
-                        c.steps
+                        c.steps,
+                        gflops,
+                        of_peak
                     );
                 }
             }
@@ -255,6 +284,20 @@ impl BenchReport {
         }
         s
     }
+}
+
+/// A training cell's achieved GFLOP/s (its counted FLOPs over the median
+/// step) and that as a share of the run's measured peak; `-` where either
+/// is unknown.
+fn roofline_columns(c: &CellResult, peak: Option<&super::roofline::Peak>) -> (String, String) {
+    let Some(flops) = c.flops_per_step else {
+        return ("-".into(), "-".into());
+    };
+    let gflops = flops / (c.step_ms_median * 1e-3) / 1e9;
+    let of_peak = peak.map_or("-".into(), |p| {
+        format!("{:.1}%", 100.0 * gflops / p.all_threads_gflops)
+    });
+    (format!("{gflops:.1}"), of_peak)
 }
 
 fn kernels_name(run: &ThreadRun) -> &'static str {
