@@ -911,6 +911,43 @@ fn a_gated_head_stores_its_gate_and_a_second_seed_reads_the_stored_bank() {
     }
 }
 
+/// Regression: a head without health signals that builds the shared bank
+/// first used to store the seg entropy of an untrained decoder, and a
+/// health head reading that bank trained on noise (and on different noise
+/// each fresh cache). Now the bank is the same whoever builds it.
+#[test]
+fn a_health_head_gets_the_same_weights_whichever_head_built_the_bank() {
+    let f = fixture();
+    std::thread::sleep(std::time::Duration::from_millis(2100));
+    let dir = tempfile::tempdir_in(&f.root).unwrap();
+    let train = |mode: &str, run: &str, cache: &str| {
+        let toml = gated_toml(f, &dir.path().join(run), mode, "");
+        let cfg = write(&dir.path().join(format!("{run}.toml")), &toml);
+        let out = std::process::Command::new(FUSION)
+            .args(["--config", &cfg, "--seed", "1"])
+            .env("FUSION_CACHE_DIR", dir.path().join(cache))
+            .output()
+            .unwrap();
+        ok(&out);
+        dir.path().join(run).join("seed-1/fusion.safetensors")
+    };
+    let alone = train("health-conditional", "alone", "cache-a");
+    train("conditional", "first", "cache-b");
+    let after = train("health-conditional", "after", "cache-b");
+    let weights = |p: &Path| {
+        let bytes = fs::read(p).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let mut v: Vec<(String, Vec<u8>)> = st
+            .tensors()
+            .into_iter()
+            .map(|(n, t)| (n, t.data().to_vec()))
+            .collect();
+        v.sort();
+        v
+    };
+    assert_eq!(weights(&alone), weights(&after));
+}
+
 #[test]
 fn bad_gate_settings_are_refused_with_the_field() {
     let f = fixture();

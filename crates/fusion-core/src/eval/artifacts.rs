@@ -287,6 +287,7 @@ pub fn load_test_sets(
                 seg: &producers.seg,
                 depth: &producers.depth,
                 probes: true,
+                decoder: true,
                 max_depth_m: producers.max_depth_m,
                 batch: cfg.batch,
             },

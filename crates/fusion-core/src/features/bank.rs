@@ -115,6 +115,8 @@ pub struct Producers<'a> {
     pub depth: &'a DepthNet,
     /// Also compute the probes (the seg decoder runs on every RGB row).
     pub probes: bool,
+    /// `seg`'s decoder holds trained weights, so probes can be computed.
+    pub decoder: bool,
     pub max_depth_m: f32,
     pub batch: usize,
 }

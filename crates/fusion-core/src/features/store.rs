@@ -143,9 +143,10 @@ pub fn build_stored(
         }
     }
     let store = path.filter(|_| !fp.racy);
-    // A stored bank always gets the probes, so that any later head reuses it.
+    // A stored bank gets the probes whenever the decoder is there to
+    // compute them, so that any later head reuses it.
     let with_probes = Producers {
-        probes: p.probes || store.is_some(),
+        probes: p.probes || (store.is_some() && p.decoder),
         ..*p
     };
     let mut bank = build(&with_probes, images, rgb_slots, depth_slots)?;

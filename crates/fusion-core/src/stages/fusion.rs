@@ -59,6 +59,8 @@ pub struct FusionOutcome {
 pub struct Producers {
     pub seg: SegNet,
     pub depth: DepthNet,
+    /// The seg decoder's trained weights are loaded (the probes need them).
+    pub decoder: bool,
     pub seg_file: FrozenFile,
     pub depth_file: FrozenFile,
     /// `fusion.inputs`: what the head is built from.
@@ -76,10 +78,17 @@ pub fn load_producers(cfg: &FusionTrainConfig, config_path: &Path) -> Result<Pro
         VarBuilder::from_varmap(&seg_vm, DType::F32, &dev),
     )?;
     let seg_file = load_prefixed(&cfg.seg.weights, &seg_vm, "encoder", &cfg.seg.prefix, "seg")?;
-    if cfg.head.mode == fusion::FusionMode::HealthConditional {
-        // The seg entropy needs the decoder too.
+    // The seg entropy (a health probe) needs the decoder. The health head
+    // requires it; any other head loads it where the file has one, so that
+    // the corrupted-row bank it stores for later heads carries the true
+    // entropy: with the decoder's random initial weights it was noise, and
+    // a health head that read such a bank trained on it.
+    let decoder = if cfg.head.mode == fusion::FusionMode::HealthConditional {
         load_prefixed(&cfg.seg.weights, &seg_vm, "decoder", "decoder", "seg")?;
-    }
+        true
+    } else {
+        load_prefixed(&cfg.seg.weights, &seg_vm, "decoder", "decoder", "seg").is_ok()
+    };
     let depth_vm = VarMap::new();
     let depth = DepthNet::new(
         &cfg.depth.model,
@@ -119,6 +128,7 @@ pub fn load_producers(cfg: &FusionTrainConfig, config_path: &Path) -> Result<Pro
     Ok(Producers {
         seg,
         depth,
+        decoder,
         seg_file,
         depth_file,
         inputs,
@@ -462,6 +472,7 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
             seg: &producers.seg,
             depth: &producers.depth,
             probes: health,
+            decoder: producers.decoder,
             max_depth_m: cfg.depth.max_depth_m,
             batch: cfg.extract_batch,
         },
