@@ -18,7 +18,7 @@ use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 use common::ci_runs::copy_dir;
-use common::{repo_root, write, write_dataset};
+use common::{repo_root, tensors, write, write_dataset};
 use fusion_sim::Weather;
 
 const SEG: &str = env!("CARGO_BIN_EXE_seg-train");
@@ -82,20 +82,6 @@ fn eval_toml(b: &Base, run_dir: &Path, head: &Path) -> String {
         b.test,
         labels()
     )
-}
-
-/// Names and bytes of every tensor of a safetensors file: the weights,
-/// without the metadata (which records the run folder).
-fn tensors(path: &Path) -> Vec<(String, Vec<u8>)> {
-    let bytes = fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let mut v: Vec<(String, Vec<u8>)> = st
-        .tensors()
-        .into_iter()
-        .map(|(n, t)| (n, t.data().to_vec()))
-        .collect();
-    v.sort();
-    v
 }
 
 fn ok(out: &Output) {

@@ -934,18 +934,7 @@ fn a_health_head_gets_the_same_weights_whichever_head_built_the_bank() {
     let alone = train("health-conditional", "alone", "cache-a");
     train("conditional", "first", "cache-b");
     let after = train("health-conditional", "after", "cache-b");
-    let weights = |p: &Path| {
-        let bytes = fs::read(p).unwrap();
-        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-        let mut v: Vec<(String, Vec<u8>)> = st
-            .tensors()
-            .into_iter()
-            .map(|(n, t)| (n, t.data().to_vec()))
-            .collect();
-        v.sort();
-        v
-    };
-    assert_eq!(weights(&alone), weights(&after));
+    assert_eq!(common::tensors(&alone), common::tensors(&after));
 }
 
 #[test]

@@ -105,3 +105,17 @@ pub fn write(path: &Path, text: &str) -> String {
     std::fs::write(path, text).expect("write");
     path.display().to_string()
 }
+
+/// Names and bytes of every tensor of a safetensors file, sorted by name:
+/// the weights, without the metadata (which records the run folder).
+pub fn tensors(path: &Path) -> Vec<(String, Vec<u8>)> {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let st = safetensors::SafeTensors::deserialize(&bytes).expect("a safetensors file");
+    let mut v: Vec<(String, Vec<u8>)> = st
+        .tensors()
+        .into_iter()
+        .map(|(n, t)| (n, t.data().to_vec()))
+        .collect();
+    v.sort();
+    v
+}
