@@ -118,7 +118,8 @@ fn run(args: Args) -> anyhow::Result<()> {
         );
         println!(
             "  {:<44} {:>9.1} s",
-            "paper scale (14000 frames) at that rate", r.paper_scale_estimate_s
+            format!("this config ({} frames) at that rate", r.config_frames),
+            r.config_estimate_s
         );
         println!(
             "{}",

@@ -545,8 +545,10 @@ pub struct BenchReport {
     pub render_fps_all_threads: f64,
     /// Full datagen (render + encode three PNGs + measurements + rename), all threads.
     pub write_fps: f64,
-    /// Paper-scale datagen (8000 training + 2 x 3000 test frames) at `write_fps`, seconds.
-    pub paper_scale_estimate_s: f64,
+    /// Every frame the benched config records (training, fusion-training
+    /// and test sets), and the seconds that takes at `write_fps`.
+    pub config_frames: u64,
+    pub config_estimate_s: f64,
 }
 
 fn render_frames(cfg: &DatagenConfig, ep: &EpisodePlan, frames: u32) -> u32 {
@@ -597,13 +599,19 @@ pub fn bench(cfg: &DatagenConfig, frames: u32, scratch: &Path) -> Result<BenchRe
     let outcome = run(&write_cfg, Path::new("bench"), &Reporter::silent())?;
     let written: u64 = outcome.datasets.iter().map(|d| d.frames).sum();
     let write_fps = written as f64 / t.elapsed().as_secs_f64();
+    let config_frames = u64::from(cfg.train.episodes + cfg.train.fusion_episodes)
+        * u64::from(cfg.train.frames_per_episode)
+        + cfg.test.weathers.len() as u64
+            * u64::from(cfg.test.episodes)
+            * u64::from(cfg.test.frames_per_episode);
     Ok(BenchReport {
         frames,
         threads,
         render_fps_one_thread: one,
         render_fps_all_threads: all,
         write_fps,
-        paper_scale_estimate_s: 14_000.0 / write_fps,
+        config_frames,
+        config_estimate_s: config_frames as f64 / write_fps,
     })
 }
 
