@@ -55,21 +55,7 @@ impl Trained {
 fn trained() -> &'static Trained {
     static TRAINED: OnceLock<Trained> = OnceLock::new();
     TRAINED.get_or_init(|| {
-        let ci = CiRuns::new();
-        run_ok(
-            env!("CARGO_BIN_EXE_seg-train"),
-            &ci.config("seg.toml", |s| s),
-            &[],
-        );
-        run_ok(
-            env!("CARGO_BIN_EXE_depth-train"),
-            &ci.config("depth.toml", |s| s),
-            &[],
-        );
-        for mode in ["conditional", "multiplier"] {
-            let cfg = ci.config(&format!("fusion-{mode}.toml"), |s| s);
-            run_ok(env!("CARGO_BIN_EXE_fusion-train"), &cfg, &["--seed", "1"]);
-        }
+        let ci = CiRuns::with_heads(&["conditional", "multiplier"]);
         // Only the two served heads, one closed-loop episode.
         let eval = ci.config("eval.toml", |s| {
             eval_with_models(&s, &["conditional", "multiplier"], 40)

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::Output;
 use std::sync::OnceLock;
 
-use common::ci_runs::{copy_dir, eval_with_models, run_in_repo, run_ok, CiRuns};
+use common::ci_runs::{copy_dir, eval_with_models, run_in_repo, CiRuns};
 use common::repo_root as root;
 
 /// A CSV file read strictly (every row as wide as the header, quoting as
@@ -41,24 +41,7 @@ fn one_line_error(out: &Output) -> String {
 /// The ci profile's producers and three heads, trained once for all tests.
 fn trained() -> &'static CiRuns {
     static TRAINED: OnceLock<CiRuns> = OnceLock::new();
-    TRAINED.get_or_init(|| {
-        let t = CiRuns::new();
-        run_ok(
-            env!("CARGO_BIN_EXE_seg-train"),
-            &t.config("seg.toml", |s| s),
-            &[],
-        );
-        run_ok(
-            env!("CARGO_BIN_EXE_depth-train"),
-            &t.config("depth.toml", |s| s),
-            &[],
-        );
-        for mode in ["conditional", "multiplier", "health"] {
-            let cfg = t.config(&format!("fusion-{mode}.toml"), |s| s);
-            run_ok(env!("CARGO_BIN_EXE_fusion-train"), &cfg, &["--seed", "1"]);
-        }
-        t
-    })
+    TRAINED.get_or_init(|| CiRuns::with_heads(&["conditional", "multiplier", "health"]))
 }
 
 fn evaluate(config: &Path) -> Output {

@@ -20,6 +20,21 @@ impl CiRuns {
         }
     }
 
+    /// A new folder with the ci profile's producers (seg-train, depth-train)
+    /// and the fusion heads `fusion-<mode>.toml` of `modes` (seed 1) trained in it.
+    pub fn with_heads(modes: &[&str]) -> CiRuns {
+        let ci = CiRuns::new();
+        let seg = ci.config("seg.toml", |s| s);
+        run_ok(env!("CARGO_BIN_EXE_seg-train"), &seg, &[]);
+        let depth = ci.config("depth.toml", |s| s);
+        run_ok(env!("CARGO_BIN_EXE_depth-train"), &depth, &[]);
+        for mode in modes {
+            let cfg = ci.config(&format!("fusion-{mode}.toml"), |s| s);
+            run_ok(env!("CARGO_BIN_EXE_fusion-train"), &cfg, &["--seed", "1"]);
+        }
+        ci
+    }
+
     /// The temp folder.
     pub fn path(&self) -> &Path {
         self.dir.path()
