@@ -79,3 +79,128 @@ pub fn run_on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
         Err(_) => f(),
     }
 }
+
+/// CPU seconds (user + system) this process has used so far, all threads
+/// together; `None` where the platform gives no such count here.
+#[allow(unsafe_code)] // getrusage has no safe wrapper in std
+pub fn cpu_seconds() -> Option<f64> {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        let mut usage = std::mem::MaybeUninit::<libc::rusage>::uninit();
+        // SAFETY: getrusage writes one `rusage` into the pointer it is given,
+        // which points at storage of that type; it is read only on success.
+        let usage = unsafe {
+            if libc::getrusage(libc::RUSAGE_SELF, usage.as_mut_ptr()) != 0 {
+                return None;
+            }
+            usage.assume_init()
+        };
+        let s = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+        Some(s(usage.ru_utime) + s(usage.ru_stime))
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    None
+}
+
+/// Wall and CPU seconds of one named phase of a stage.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Phase {
+    pub name: String,
+    pub wall_s: f64,
+    /// `None` where [`cpu_seconds`] is not available.
+    pub cpu_s: Option<f64>,
+}
+
+impl Phase {
+    /// `name: wall 12.3 s, cpu 23.4 s (1.90 cores)`.
+    pub fn describe(&self) -> String {
+        match self.cpu_s {
+            Some(c) => format!(
+                "{}: wall {:.1} s, cpu {:.1} s ({:.2} cores)",
+                self.name,
+                self.wall_s,
+                c,
+                c / self.wall_s.max(1e-9)
+            ),
+            None => format!("{}: wall {:.1} s", self.name, self.wall_s),
+        }
+    }
+}
+
+/// Where a phase began ([`Phases::mark`]).
+#[derive(Debug, Clone, Copy)]
+pub struct Mark {
+    wall: std::time::Instant,
+    cpu_s: Option<f64>,
+}
+
+/// The phases of a stage, timed one after another (not part of any
+/// deterministic output: they go to stdout).
+#[derive(Debug, Clone, Default)]
+pub struct Phases {
+    pub phases: Vec<Phase>,
+}
+
+impl Phases {
+    /// Runs `f` and records its wall and CPU time as phase `name`.
+    pub fn time<R>(&mut self, name: &str, f: impl FnOnce() -> R) -> R {
+        let mark = Phases::mark();
+        let r = f();
+        self.record(name, mark);
+        r
+    }
+
+    /// The clocks now, for [`Phases::record`].
+    pub fn mark() -> Mark {
+        Mark {
+            wall: std::time::Instant::now(),
+            cpu_s: cpu_seconds(),
+        }
+    }
+
+    /// Records phase `name` as the time from `mark` to now.
+    pub fn record(&mut self, name: &str, mark: Mark) {
+        self.phases.push(Phase {
+            name: name.to_string(),
+            wall_s: mark.wall.elapsed().as_secs_f64(),
+            cpu_s: mark.cpu_s.zip(cpu_seconds()).map(|(a, b)| b - a),
+        });
+    }
+
+    /// Wall seconds of the phases named `name`, summed.
+    pub fn wall_s(&self, name: &str) -> f64 {
+        self.phases
+            .iter()
+            .filter(|p| p.name == name)
+            .map(|p| p.wall_s)
+            .sum()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_phase_records_its_wall_and_cpu_time() {
+        let mut phases = Phases::default();
+        let sum = phases.time("spin", || {
+            let t = std::time::Instant::now();
+            let mut x = 0u64;
+            while t.elapsed().as_millis() < 30 {
+                x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+            }
+            x
+        });
+        std::hint::black_box(sum);
+        let p = &phases.phases[0];
+        assert_eq!(p.name, "spin");
+        assert!(p.wall_s >= 0.03, "{p:?}");
+        if let Some(cpu) = p.cpu_s {
+            assert!(cpu > 0.0, "{p:?}");
+        }
+        assert_eq!(phases.wall_s("spin"), p.wall_s);
+        assert_eq!(phases.wall_s("other"), 0.0);
+        assert!(p.describe().starts_with("spin: wall "));
+    }
+}

@@ -45,6 +45,9 @@ fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     let t = &out.timing;
+    for phase in &t.phases {
+        println!("timings: {}", phase.describe());
+    }
     println!(
         "evaluated {} samples in {:.1} s ({:.0} samples/s); closed loop {} steps in {:.1} s ({:.0} steps/s)",
         t.samples,

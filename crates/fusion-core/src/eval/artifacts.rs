@@ -22,6 +22,7 @@ use crate::features::frozen::{sha256_hex, CONFIG_KEY, INPUTS_KEY, STAGE_KEY};
 use crate::features::store;
 use crate::models::{DepthNet, FusionHead, SegNet};
 use crate::reporter::Reporter;
+use crate::runtime::Phases;
 use crate::train::checkpoint::load_weights_strict;
 
 /// A loaded head with what it was built from.
@@ -182,9 +183,11 @@ pub fn load_producers(train_cfg: &FusionTrainConfig) -> Result<Producers> {
             sha256: file_sha(p)?,
         })
     };
+    // Every use here is inference: detached weights record no autograd
+    // graph (the same ops, so the same bits, with less bookkeeping).
     Ok(Producers {
-        seg,
-        depth,
+        seg: seg.detached(),
+        depth: depth.detached(),
         max_depth_m: train_cfg.depth.max_depth_m,
         seg_file: file(&train_cfg.seg.weights)?,
         depth_file: file(&train_cfg.depth.weights)?,
@@ -250,19 +253,22 @@ pub fn open_test_sets(cfg: &EvalConfig) -> Result<Vec<(PathBuf, Dataset)>> {
 }
 
 /// Decodes each test set once (or reads its decoded cache) and caches its
-/// features through the producers.
+/// features through the producers; times both per set in `phases`.
 pub fn load_test_sets(
     cfg: &EvalConfig,
     datasets: Vec<(PathBuf, Dataset)>,
     remap: &LabelRemap,
     producers: &Producers,
     reporter: &Reporter,
+    phases: &mut Phases,
 ) -> Result<Vec<TestSet>> {
     let policy = CachePolicy::from_env()?;
     let train_weather = Dataset::open(&cfg.train_data)?.info().spec.weather;
     let mut sets = Vec::new();
     for (path, ds) in datasets {
         crate::data::images::check_image_size(&ds, 128)?;
+        let weather = ds.info().spec.weather;
+        let mark = Phases::mark();
         let (images, load) = Images::load_cached(
             &ds,
             Wanted {
@@ -272,7 +278,7 @@ pub fn load_test_sets(
             },
             &policy,
         )?;
-        let weather = ds.info().spec.weather;
+        phases.record(&format!("images {weather}"), mark);
         // The catalogue's failures are applied to the training weather's set.
         let (rgb_slots, depth_slots) = if weather == train_weather {
             catalogue_slots()
@@ -282,6 +288,7 @@ pub fn load_test_sets(
         let (rgb_slots, rgb_training): (Vec<_>, Vec<_>) = rgb_slots.into_iter().unzip();
         let (depth_slots, depth_training): (Vec<_>, Vec<_>) = depth_slots.into_iter().unzip();
         let mut notes = load.notes.clone();
+        let mark = Phases::mark();
         let (bank, bank_source) = store::build_stored(
             &bank::Producers {
                 seg: &producers.seg,
@@ -302,6 +309,7 @@ pub fn load_test_sets(
             &policy,
             &mut notes,
         )?;
+        phases.record(&format!("features {weather}"), mark);
         for note in &notes {
             reporter.line(format!("evaluate: note: {note}"));
         }

@@ -5,7 +5,6 @@
 
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::time::Instant;
 
 use fusion_sim::{SimConfig, Weather};
 use rayon::prelude::*;
@@ -27,6 +26,7 @@ use crate::data::{Images, LabelRemap};
 use crate::error::{Error, Result};
 use crate::models::{FusionHead, FusionMode};
 use crate::reporter::Reporter;
+use crate::runtime::Phases;
 
 /// The weather of a test set, as the report names it.
 fn weather_name(s: &TestSet) -> String {
@@ -57,35 +57,41 @@ pub struct Evaluation<'a> {
     pub sets: &'a [TestSet],
 }
 
-/// Writes the report and every figure into `out`; returns the report, the
-/// closed-loop steps driven and the seconds they took.
+/// Writes the report and every figure into `out`, timing each section in
+/// `phases` ([`CLOSED_LOOP_PHASE`] is the closed loop); returns the report
+/// and the closed-loop steps driven.
 pub fn write_report(
     ev: &Evaluation<'_>,
     out: &Path,
     reporter: &Reporter,
-) -> Result<(Report, u64, f64)> {
+    phases: &mut Phases,
+) -> Result<(Report, u64)> {
     let cfg = ev.cfg;
     let mut notes = Vec::new();
-    let preds = open_loop(ev, out)?;
+    let preds = phases.time("open loop", || open_loop(ev, out))?;
     let main = cfg
         .models
         .iter()
         .position(|m| m.name == cfg.main_model)
         .expect("validated");
     let huber_table = paper_table(ev, main, &preds);
-    let segmentation = segmentation_quality(ev, out)?;
+    let segmentation = phases.time("segmentation", || segmentation_quality(ev, out))?;
     let traces = match &cfg.traces_model {
         None => {
             notes.push("no traces_model configured: multiplier traces skipped".into());
             None
         }
-        Some(name) => multiplier_traces(cfg, name, ev.heads, ev.sets, &preds, out, &mut notes)?,
+        Some(name) => phases.time("traces", || {
+            multiplier_traces(cfg, name, ev.heads, ev.sets, &preds, out, &mut notes)
+        })?,
     };
-    let started = Instant::now();
-    let (closed_loop, steps) = closed_loop(ev, main, out, reporter, &mut notes)?;
-    let closed_loop_s = started.elapsed().as_secs_f64();
-    let ablation = ablation(ev, &preds)?;
-    let catalogue = failure_catalogue(cfg, ev.producers, ev.heads, ev.sets, out, &mut notes)?;
+    let (closed_loop, steps) = phases.time(CLOSED_LOOP_PHASE, || {
+        closed_loop(ev, main, out, reporter, &mut notes)
+    })?;
+    let ablation = phases.time("ablation", || ablation(ev, &preds))?;
+    let catalogue = phases.time("catalogue", || {
+        failure_catalogue(cfg, ev.producers, ev.heads, ev.sets, out, &mut notes)
+    })?;
 
     let report = Report {
         generator: format!("evaluate {}", env!("CARGO_PKG_VERSION")),
@@ -99,12 +105,17 @@ pub fn write_report(
         catalogue,
         notes,
     };
-    let json = serde_json::to_string_pretty(&report)
-        .map_err(|e| Error::Compute(format!("report to JSON: {e}")))?;
-    crate::data::io::write_bytes_atomic(&out.join("report.json"), json.as_bytes())?;
-    crate::data::io::write_bytes_atomic(&out.join("report.md"), report.to_markdown().as_bytes())?;
-    Ok((report, steps, closed_loop_s))
+    phases.time("report files", || -> Result<()> {
+        let json = serde_json::to_string_pretty(&report)
+            .map_err(|e| Error::Compute(format!("report to JSON: {e}")))?;
+        crate::data::io::write_bytes_atomic(&out.join("report.json"), json.as_bytes())?;
+        crate::data::io::write_bytes_atomic(&out.join("report.md"), report.to_markdown().as_bytes())
+    })?;
+    Ok((report, steps))
 }
+
+/// The phase name of the closed loop in [`write_report`]'s timings.
+pub const CLOSED_LOOP_PHASE: &str = "closed loop";
 
 /// Open loop: every head, seed, test set and sensor configuration, keyed
 /// (model entry, seed, test set, sensors); also written as `predictions.csv`.
@@ -257,6 +268,11 @@ fn segmentation_quality(ev: &Evaluation<'_>, out: &Path) -> Result<Vec<SegQualit
 
 /// The closed loop: the paper's nine videos, each driven over the test
 /// set's recorded scenarios; returns the cases and the steps driven.
+///
+/// The drives of every video run in one parallel pass over the thread pool
+/// (each drive is independent of the others), and are then summarised
+/// video by video in the order of [`closed_loop_cases`], so the report does
+/// not depend on which thread drove what.
 fn closed_loop(
     ev: &Evaluation<'_>,
     main: usize,
@@ -270,6 +286,19 @@ fn closed_loop(
     if !cfg.closed_loop.enabled {
         return Ok((cases_out, steps));
     }
+    // The videos to drive, each with its test set, simulator and scenarios
+    // (none when one of its episodes has no scenario: then it has no drives).
+    struct Video<'s> {
+        video: u32,
+        entry: usize,
+        weather: Weather,
+        sensors: Sensors,
+        set: &'s TestSet,
+        sim: SimConfig,
+        head: &'s FusionHead,
+        scenarios: Vec<crate::data::EpisodeScenario>,
+    }
+    let mut videos = Vec::new();
     for (video, entry, weather, sensors) in closed_loop_cases(cfg, main, ev.heads) {
         let Some(set) = ev.sets.iter().find(|s| s.weather == weather) else {
             continue;
@@ -291,35 +320,66 @@ fn closed_loop(
             .episodes
             .unwrap_or(usize::MAX)
             .min(set.dataset.episodes().len());
-        let results: Vec<DriveResult> = (0..n_eps)
-            .into_par_iter()
-            .map(|e| {
-                let sc = set.dataset.info().episodes[e].scenario.clone();
-                sc.map(|sc| drive_model(&sim, weather, &sc, cfg, ev.producers, &head.head, sensors))
-            })
+        let scenarios = (0..n_eps)
+            .map(|e| set.dataset.info().episodes[e].scenario.clone())
             .collect::<Option<Vec<_>>>()
             .unwrap_or_default();
+        videos.push(Video {
+            video,
+            entry,
+            weather,
+            sensors,
+            set,
+            sim,
+            head: &head.head,
+            scenarios,
+        });
+    }
+    let jobs: Vec<(usize, usize)> = videos
+        .iter()
+        .enumerate()
+        .flat_map(|(v, x)| (0..x.scenarios.len()).map(move |e| (v, e)))
+        .collect();
+    let mut driven: Vec<DriveResult> = jobs
+        .into_par_iter()
+        .map(|(v, e)| {
+            let x = &videos[v];
+            drive_model(
+                &x.sim,
+                x.weather,
+                &x.scenarios[e],
+                cfg,
+                ev.producers,
+                x.head,
+                x.sensors,
+            )
+        })
+        .collect();
+    let mut rest = driven.drain(..);
+    for x in &videos {
+        let results: Vec<DriveResult> = rest.by_ref().take(x.scenarios.len()).collect();
         steps += results.iter().map(|r| r.steps as u64).sum::<u64>();
         let summary = summarise(&results);
+        let (video, weather, sensors) = (x.video, x.weather, x.sensors);
         reporter.progress(format!(
             "evaluate: closed loop {video}: {} {weather} {}: {}/{} turns",
-            cfg.models[entry].name,
+            cfg.models[x.entry].name,
             sensors.name(),
             summary.successes,
             summary.drives
         ));
         trajectory_figure(
             &out.join(format!("trajectories-{video}.png")),
-            set,
-            &sim,
+            x.set,
+            &x.sim,
             &results,
             video,
-            &cfg.models[entry].name,
+            &cfg.models[x.entry].name,
             sensors,
         )?;
         cases_out.push(ClosedLoopCase {
             video,
-            model: cfg.models[entry].name.clone(),
+            model: cfg.models[x.entry].name.clone(),
             weather: weather.name().into(),
             sensors: sensors.name().into(),
             summary,

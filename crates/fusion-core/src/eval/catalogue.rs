@@ -288,12 +288,16 @@ fn cases(sets: &[SetView<'_>], base: usize) -> Vec<Case> {
     out
 }
 
+/// One status signal: its name, its per-sample vector, and whether the
+/// value itself is the score.
+type Signal = (String, Vec<Vec<f64>>, bool);
+
 /// Status signals of one head output: `(name, per-sample vector, whether
 /// the value itself is the score)`. The health gate's margins are scores
 /// as they stand (the gate fires above 0), every other signal is scored by
 /// its distance from the clean median (module docs).
-fn status_signals(out: &HeadOut) -> Vec<(String, Vec<Vec<f64>>, bool)> {
-    let mut s: Vec<(String, Vec<Vec<f64>>, bool)> = Vec::new();
+fn status_signals(out: &HeadOut) -> Vec<Signal> {
+    let mut s: Vec<Signal> = Vec::new();
     if let Some(g) = &out.gate {
         for (k, name) in GATE_SIGNALS.iter().enumerate() {
             s.push(((*name).into(), g.iter().map(|r| vec![r[k]]).collect(), true));
@@ -465,18 +469,41 @@ pub fn run(inp: &Inputs<'_>) -> Result<Catalogue> {
             }
         }
     }
+    // Each detector's clean signal and clean scores once, and each case's
+    // signals once per head (the same values as computed per detector).
+    let col = |x: &[Vec<f64>]| -> Vec<f64> { x.iter().map(|r| r[0]).collect() };
+    let mut clean_signals: Vec<Option<Vec<Signal>>> = vec![None; inp.heads.len()];
+    for &(hi, _) in &sig_index {
+        clean_signals[hi].get_or_insert_with(|| status_signals(&outs[0][hi]));
+    }
+    let negatives: Vec<Vec<f64>> = sig_index
+        .iter()
+        .map(|&(hi, k)| {
+            let (_, clean, raw) = &clean_signals[hi].as_ref().expect("filled above")[k];
+            if *raw {
+                col(clean)
+            } else {
+                deviation(clean, clean)
+            }
+        })
+        .collect();
     let mut detection = Vec::new();
     for (ci, c) in cases.iter().enumerate().skip(1) {
+        let failed_signals: Vec<Option<Vec<Signal>>> = clean_signals
+            .iter()
+            .enumerate()
+            .map(|(hi, used)| used.as_ref().map(|_| status_signals(&outs[ci][hi])))
+            .collect();
         let auroc_row = sig_index
             .iter()
-            .map(|&(hi, k)| {
-                let (_, clean, raw) = &status_signals(&outs[0][hi])[k];
-                let failed = &status_signals(&outs[ci][hi])[k].1;
+            .zip(&negatives)
+            .map(|(&(hi, k), negative)| {
+                let (_, clean, raw) = &clean_signals[hi].as_ref().expect("filled above")[k];
+                let failed = &failed_signals[hi].as_ref().expect("same heads")[k].1;
                 if *raw {
-                    let col = |x: &[Vec<f64>]| -> Vec<f64> { x.iter().map(|r| r[0]).collect() };
-                    auroc(&col(clean), &col(failed))
+                    auroc(negative, &col(failed))
                 } else {
-                    auroc(&deviation(clean, clean), &deviation(clean, failed))
+                    auroc(negative, &deviation(clean, failed))
                 }
             })
             .collect();

@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use candle_core::{DType, Device};
+use rayon::prelude::*;
 
 use super::artifacts::{Producers, TestSet};
 use super::catalogue;
@@ -89,15 +90,23 @@ pub fn segment_set(
     let mut buf = Vec::new();
     for idx in all.chunks(batch) {
         let x = set.images.rgb_batch(idx, &mut buf, &Device::Cpu)?;
+        // The argmax per sample over the thread pool (candle's runs on one
+        // thread); the same op on each sample, so the same classes.
         let logits = candle_core::Module::forward(&p.seg, &x)?; // [B, C, H, W]
-        let pred: Vec<u8> = logits
-            .argmax(1)?
-            .flatten_all()?
-            .to_dtype(DType::U8)?
-            .to_vec1::<u8>()?; // [B*H*W]
+        let pred: Vec<Vec<u8>> = (0..idx.len())
+            .into_par_iter()
+            .map(|k| -> Result<Vec<u8>> {
+                Ok(logits
+                    .narrow(0, k, 1)?
+                    .argmax(1)?
+                    .flatten_all()?
+                    .to_dtype(DType::U8)?
+                    .to_vec1::<u8>()?) // [H*W]
+            })
+            .collect::<Result<_>>()?;
         for (k, &i) in idx.iter().enumerate() {
             let truth = &set.images.labels[i * px..(i + 1) * px];
-            let guess = &pred[k * px..(k + 1) * px];
+            let guess = &pred[k];
             confusion.add(truth, guess);
             if keep.contains(&i) {
                 kept.push(guess.to_vec());

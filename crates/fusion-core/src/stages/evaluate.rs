@@ -21,9 +21,10 @@ use crate::config::eval::EvalConfig;
 use crate::data::LabelRemap;
 use crate::error::{Error, Result};
 use crate::eval::artifacts::{load_heads, load_test_sets, open_test_sets};
-use crate::eval::assemble::{write_report, Evaluation};
+use crate::eval::assemble::{write_report, Evaluation, CLOSED_LOOP_PHASE};
 use crate::eval::report::Report;
 use crate::reporter::Reporter;
+use crate::runtime::{Phase, Phases};
 
 /// Seconds spent and throughput, printed (not part of the deterministic report).
 #[derive(Debug, Clone)]
@@ -32,6 +33,8 @@ pub struct Timing {
     pub open_loop_s: f64,
     pub closed_loop_steps: u64,
     pub closed_loop_s: f64,
+    /// Wall and CPU seconds of each phase, in the order they ran.
+    pub phases: Vec<Phase>,
 }
 
 pub struct Outcome {
@@ -52,13 +55,14 @@ pub fn run(config_path: &Path, reporter: &Reporter) -> Result<Outcome> {
             path: cfg.run_dir.clone(),
         });
     }
+    let mut phases = Phases::default();
     let remap = LabelRemap::load(&cfg.labels)?;
     let datasets = open_test_sets(&cfg)?;
 
-    let (heads, producers) = load_heads(&cfg, config_path)?;
+    let (heads, producers) = phases.time("load heads", || load_heads(&cfg, config_path))?;
     // Decode each test set once (or read its decoded cache) and cache its features.
     let started = Instant::now();
-    let sets = load_test_sets(&cfg, datasets, &remap, &producers, reporter)?;
+    let sets = load_test_sets(&cfg, datasets, &remap, &producers, reporter, &mut phases)?;
     let samples: usize = sets.iter().map(|s| s.images.n).sum();
 
     let tmp = cfg.run_dir.with_file_name(format!(
@@ -79,14 +83,15 @@ pub fn run(config_path: &Path, reporter: &Reporter) -> Result<Outcome> {
         heads: &heads,
         sets: &sets,
     };
-    let result = write_report(&evaluation, &tmp, reporter);
-    let (report, closed_loop_steps, closed_loop_s) = match result {
+    let result = write_report(&evaluation, &tmp, reporter, &mut phases);
+    let (report, closed_loop_steps) = match result {
         Ok(r) => r,
         Err(e) => {
             let _ = std::fs::remove_dir_all(&tmp);
             return Err(e);
         }
     };
+    let closed_loop_s = phases.wall_s(CLOSED_LOOP_PHASE);
     let open_loop_s = started.elapsed().as_secs_f64() - closed_loop_s;
     if let Some(parent) = cfg.run_dir.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
@@ -104,6 +109,7 @@ pub fn run(config_path: &Path, reporter: &Reporter) -> Result<Outcome> {
             open_loop_s,
             closed_loop_steps,
             closed_loop_s,
+            phases: phases.phases,
         },
     })
 }
