@@ -894,6 +894,17 @@ fn a_gated_head_stores_its_gate_and_a_second_seed_reads_the_stored_bank() {
                 "{name} {v:?}"
             );
         }
+        // The depth-net fallback (the default) is the depth net's own control.
+        for layer in ["fc1.weight", "fc1.bias", "fc2.weight", "fc2.bias"] {
+            assert_eq!(
+                tensor_values(&file, &format!("health.gate.fallback.{layer}")),
+                tensor_values(
+                    &f.depth.join("depth.safetensors"),
+                    &format!("control.{layer}")
+                ),
+                "{layer}"
+            );
+        }
         // A blank depth map has every pixel invalid.
         assert_eq!(
             tensor_values(&file, "health.gate.depth.blank_probes")[0],
@@ -959,6 +970,21 @@ fn bad_gate_settings_are_refused_with_the_field() {
         assert_one_line_error(&out, &["bad.toml", "head.gate_false_alarm", wanted]);
         assert!(!run_dir.exists());
     }
+    for (head, wanted) in [
+        ("gate_fallback = \"head\"", "gate_false_alarm"),
+        (
+            "gate_false_alarm = 0.01\ncontrol_hidden = 7",
+            "control_hidden is 7",
+        ),
+    ] {
+        let cfg = write(
+            &dir.path().join("bad.toml"),
+            &gated_toml(f, &run_dir, "health-conditional", head),
+        );
+        let out = run(FUSION, &["--config", &cfg]);
+        assert_one_line_error(&out, &["bad.toml", "head.gate_fallback", wanted]);
+        assert!(!run_dir.exists());
+    }
 }
 
 #[test]
@@ -978,6 +1004,8 @@ fn a_gated_head_file_without_a_gate_tensor_is_refused_naming_it() {
     for cut_name in [
         "health.gate.rgb.threshold",
         "health.gate.depth.blank_features",
+        "health.gate.fallback.fc1.weight",
+        "health.gate.fallback.fc2.bias",
     ] {
         let kept: Vec<(String, safetensors::tensor::TensorView<'_>)> = st
             .tensors()

@@ -327,10 +327,12 @@ fn the_health_gate_feeds_a_gated_sensor_exactly_its_blank_input() {
         certainty: true,
         cond_size: 2,
         gate_false_alarm: Some(0.1),
+        gate_fallback: Some(fusion::GateFallback::Head),
         ..Default::default()
     };
     let (vm, head) = build(3, |vb| FusionHead::new(&cfg, vb));
     assert!(head.has_gate());
+    assert!(!head.has_depth_net_fallback());
     let rows: Vec<usize> = (0..b).collect();
     let rgb_q: Vec<f32> = qv.chunks(3).map(|r| r[0]).collect();
     let depth_q: Vec<f32> = qv.chunks(3).flat_map(|r| [r[1], r[2]]).collect();
@@ -410,6 +412,80 @@ fn the_health_gate_feeds_a_gated_sensor_exactly_its_blank_input() {
     let (vm2, h2) = build(3, |vb| FusionHead::new(&plain, vb));
     assert!(!h2.has_gate());
     assert!(h2.set_gate(&vm2, &gate).is_err());
+}
+
+#[test]
+fn a_gated_rgb_row_steers_by_the_depth_net_and_every_other_row_by_the_head() {
+    use fusion_core::models::health::{fit, GateFit};
+    let b = 12;
+    let mut rng = Rng::new(11);
+    let d = randn(&mut rng, &[b, 5], 1.0);
+    let e = randn(&mut rng, &[b, 64], 1.0);
+    let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let qv: Vec<f32> = (0..b * 3).map(|i| (i % 7) as f32 * 0.1).collect();
+    let q = Tensor::from_slice(&qv, (b, 3), &Device::Cpu).unwrap();
+    let gated_cfg = |fallback| FusionConfig {
+        mode: FusionMode::HealthConditional,
+        certainty: true,
+        cond_size: 2,
+        gate_false_alarm: Some(0.1),
+        gate_fallback: fallback,
+        ..Default::default()
+    };
+    // Absent, the fallback is the depth net's; the same seed gives both heads
+    // the same trained weights (the gate's constants are never initialised).
+    let (vm, head) = build(4, |vb| FusionHead::new(&gated_cfg(None), vb));
+    let (vm_h, twin) = build(4, |vb| {
+        FusionHead::new(&gated_cfg(Some(fusion::GateFallback::Head)), vb)
+    });
+    assert!(head.has_depth_net_fallback() && !twin.has_depth_net_fallback());
+    let (_, depth_net) = build(5, |vb| DepthNet::new(&DepthNetConfig::default(), vb));
+    let rows: Vec<usize> = (0..b).collect();
+    let rgb_q: Vec<f32> = qv.chunks(3).map(|r| r[0]).collect();
+    let depth_q: Vec<f32> = qv.chunks(3).flat_map(|r| [r[1], r[2]]).collect();
+    let f = fit(&flat(&e), 64, &flat(&d), 5, &rgb_q, &depth_q, &rows).unwrap();
+    let scores = flat(&head.gate_scores(&d, &e, &q).unwrap());
+    let median = |c: usize| {
+        let mut v: Vec<f32> = scores.iter().skip(c).step_by(2).copied().collect();
+        v.sort_by(f32::total_cmp);
+        v[b / 2]
+    };
+    let gate = GateFit {
+        depth_threshold: median(0),
+        rgb_threshold: median(1),
+        blank_depth: vec![0.5; 5],
+        blank_depth_probes: vec![1.0, 0.0],
+        blank_embedding: vec![0.1; 64],
+        blank_rgb_probes: vec![2.0],
+    };
+    for (vm, h) in [(&vm, &head), (&vm_h, &twin)] {
+        h.set_health_fit(vm, &f).unwrap();
+        h.set_gate(vm, &gate).unwrap();
+    }
+    assert!(twin
+        .set_gate_fallback(&vm_h, &depth_net.control_tensors())
+        .is_err());
+    head.set_gate_fallback(&vm, &depth_net.control_tensors())
+        .unwrap();
+    let out = head.forward_with_probes(&d, &e, Some(&q)).unwrap();
+    let own = twin.forward_with_probes(&d, &e, Some(&q)).unwrap();
+    let margins = flat(out.gate.as_ref().unwrap());
+    let (steer, head_steer) = (flat(&out.steer), flat(&own.steer));
+    let depth_steer = flat(&depth_net.control(&d).unwrap());
+    let mut cases = [0usize; 2];
+    for i in 0..b {
+        let (md, me) = (margins[2 * i], margins[2 * i + 1]);
+        if me > 0.0 && md <= me {
+            cases[0] += 1;
+            assert_eq!(steer[i], depth_steer[i], "row {i}: the depth net's steer");
+        } else {
+            cases[1] += 1;
+            assert_eq!(steer[i], head_steer[i], "row {i}: the head's steer");
+        }
+    }
+    assert!(cases[0] > 0 && cases[1] > 0, "{cases:?}");
+    // The fallback's constants are never trained.
+    assert!(!fusion::is_trained("health.gate.fallback.fc1.weight"));
 }
 
 // ---------------------------------------------------------------- names

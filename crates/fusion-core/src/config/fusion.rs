@@ -135,6 +135,27 @@ impl FusionTrainConfig {
                 ));
             }
         }
+        if cfg.head.gate_fallback.is_some() && cfg.head.gate_false_alarm.is_none() {
+            return Err(Error::field(
+                path,
+                None,
+                "head.gate_fallback",
+                "is the health gate's fallback: set head.gate_false_alarm too",
+            ));
+        }
+        if cfg.head.fallback() == Some(crate::models::fusion::GateFallback::DepthNet)
+            && cfg.depth.model.hidden != cfg.head.control_hidden
+        {
+            return Err(Error::field(
+                path,
+                None,
+                "head.gate_fallback",
+                format!(
+                    "\"depth-net\" copies the depth net's control (depth.model.hidden = {}) into the head, whose control_hidden is {}: they must be equal",
+                    cfg.depth.model.hidden, cfg.head.control_hidden
+                ),
+            ));
+        }
         if cfg.head.embedding_dim != cfg.seg.model.embedding_dim {
             return Err(Error::field(
                 path,

@@ -120,6 +120,26 @@ pub fn read_head(path: &Path) -> Result<HeadFile> {
         &train_cfg.head,
         VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
     )?;
+    if head.has_depth_net_fallback() {
+        // A gated head written before the fallback existed lacks it.
+        let names = safetensors::SafeTensors::deserialize(&bytes)
+            .map(|st| {
+                st.names()
+                    .into_iter()
+                    .map(str::to_string)
+                    .collect::<Vec<String>>()
+            })
+            .unwrap_or_default();
+        for t in crate::models::fusion::FALLBACK_TENSORS {
+            let name = format!("{}.gate.{t}", crate::models::fusion::HEALTH_PREFIX);
+            if !names.contains(&name) {
+                return Err(Error::weights(
+                    path,
+                    format!("head.gate_fallback = \"depth-net\" but the file has no tensor {name} (the depth net's control layers): retrain it with fusion-train"),
+                ));
+            }
+        }
+    }
     load_weights_strict(path, &vm)?;
     Ok(HeadFile {
         head,

@@ -218,6 +218,20 @@ impl DepthNet {
         self.fc2.forward(&h) // [B, 10] -> [B, 1]
     }
 
+    /// The control layers' tensors (layers 10-12) under their file names
+    /// `control.fc{1,2}.{weight,bias}`, detached (the health gate's
+    /// depth-net fallback copies them into a head).
+    pub fn control_tensors(&self) -> Vec<(String, Tensor)> {
+        let mut out = Vec::with_capacity(4);
+        for (name, layer) in [("fc1", &self.fc1), ("fc2", &self.fc2)] {
+            out.push((format!("control.{name}.weight"), layer.weight().detach()));
+            if let Some(b) = layer.bias() {
+                out.push((format!("control.{name}.bias"), b.detach()));
+            }
+        }
+        out
+    }
+
     /// Every layer's output in order, for inspection and shape tests:
     /// conv1, relu1, pool1, conv2, relu2, pool2, conv3, relu3, pool3, flatten,
     /// fc1, relu4, fc2.

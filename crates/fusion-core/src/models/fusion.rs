@@ -118,6 +118,29 @@ pub struct FusionConfig {
     /// module docs); absent: no gate.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub gate_false_alarm: Option<f64>,
+    /// `health-conditional` with a gate: what steers a frame whose RGB is
+    /// gated (and whose depth is not); absent: [`GateFallback::DepthNet`].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gate_fallback: Option<GateFallback>,
+}
+
+/// What steers a frame whose RGB sensor the health gate flags.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum GateFallback {
+    /// The frozen depth net's own control layers on the depth features (its
+    /// steering output), copied into the head's file by fusion-train.
+    DepthNet,
+    /// The head itself on the blank RGB input (its depth-only path).
+    Head,
+}
+
+impl FusionConfig {
+    /// The gate's fallback for a gated RGB sensor; `None` without a gate.
+    pub fn fallback(&self) -> Option<GateFallback> {
+        self.gate_false_alarm
+            .map(|_| self.gate_fallback.unwrap_or(GateFallback::DepthNet))
+    }
 }
 
 fn is_false(b: &bool) -> bool {
@@ -138,6 +161,7 @@ impl Default for FusionConfig {
             standardise: true,
             certainty: false,
             gate_false_alarm: None,
+            gate_fallback: None,
         }
     }
 }
@@ -211,10 +235,42 @@ struct GateConsts {
     blank_depth_probes: Tensor,
     blank_embedding: Tensor,
     blank_rgb_probes: Tensor,
+    /// The depth net's control layers (`GateFallback::DepthNet`).
+    fallback: Option<Control>,
 }
 
+/// Tensors of the depth-net fallback under `health.gate.`, in the depth
+/// net's file order (`control.fc1.weight` there is `fallback.fc1.weight` here).
+pub const FALLBACK_TENSORS: [&str; 4] = [
+    "fallback.fc1.weight",
+    "fallback.fc1.bias",
+    "fallback.fc2.weight",
+    "fallback.fc2.bias",
+];
+
 impl GateConsts {
-    fn new(depth_dim: usize, embedding_dim: usize, vb: VarBuilder) -> Result<Self> {
+    fn new(
+        depth_dim: usize,
+        embedding_dim: usize,
+        fallback_hidden: Option<usize>,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let fallback = match fallback_hidden {
+            Some(h) => {
+                // Constants copied from the depth net, never initialised or trained.
+                let f = vb.pp("fallback");
+                let layer = |vb: VarBuilder, input: usize, out: usize| -> Result<Linear> {
+                    let w = vb.get_with_hints((out, input), "weight", Init::Const(0.0))?;
+                    let b = vb.get_with_hints(out, "bias", Init::Const(0.0))?;
+                    Ok(Linear::new(w, Some(b)))
+                };
+                Some(Control {
+                    fc1: layer(f.pp("fc1"), depth_dim, h)?,
+                    fc2: layer(f.pp("fc2"), h, 1)?,
+                })
+            }
+            None => None,
+        };
         let (d, r) = (vb.pp("depth"), vb.pp("rgb"));
         // Until fitted the thresholds gate nothing.
         let never = Init::Const(f64::from(f32::MAX));
@@ -237,6 +293,7 @@ impl GateConsts {
                 "blank_probes",
                 Init::Const(0.0),
             )?,
+            fallback,
         })
     }
 }
@@ -261,15 +318,24 @@ struct HealthConsts {
 }
 
 impl HealthConsts {
-    fn new(depth_dim: usize, embedding_dim: usize, gated: bool, vb: VarBuilder) -> Result<Self> {
+    fn new(cfg: &FusionConfig, vb: VarBuilder) -> Result<Self> {
+        let (depth_dim, embedding_dim) = (cfg.depth_dim, cfg.embedding_dim);
         let e = vb.pp("embedding");
         let d = vb.pp("depth");
         let s = vb.pp("signals");
         let n = health::N_SIGNALS;
-        let gate = if gated {
-            Some(GateConsts::new(depth_dim, embedding_dim, vb.pp("gate"))?)
-        } else {
-            None
+        // The depth net's control is as wide as the head's (both F4; the
+        // fusion-train config checks it against the depth net's).
+        let fallback_hidden =
+            (cfg.fallback() == Some(GateFallback::DepthNet)).then_some(cfg.control_hidden);
+        let gate = match cfg.fallback() {
+            Some(_) => Some(GateConsts::new(
+                depth_dim,
+                embedding_dim,
+                fallback_hidden,
+                vb.pp("gate"),
+            )?),
+            None => None,
         };
         Ok(Self {
             gate,
@@ -459,12 +525,7 @@ impl FusionHead {
                     fc1: linear(f + health::N_SIGNALS, cfg.cond_hidden, c.pp("fc1"))?,
                     fc2: linear(cfg.cond_hidden, cfg.cond_size, c.pp("fc2"))?,
                     activation: cfg.cond_activation,
-                    consts: HealthConsts::new(
-                        cfg.depth_dim,
-                        cfg.embedding_dim,
-                        cfg.gate_false_alarm.is_some(),
-                        vb.pp(HEALTH_PREFIX),
-                    )?,
+                    consts: HealthConsts::new(cfg, vb.pp(HEALTH_PREFIX))?,
                 };
                 (head, f + cfg.cond_size)
             }
@@ -603,6 +664,53 @@ impl FusionHead {
         Ok(())
     }
 
+    /// The depth-net fallback's control layers (`gate_fallback = "depth-net"`).
+    fn fallback(&self) -> Option<&Control> {
+        match &self.head {
+            Head::HealthConditional { consts, .. } => {
+                consts.gate.as_ref().and_then(|g| g.fallback.as_ref())
+            }
+            _ => None,
+        }
+    }
+
+    /// Whether a gated RGB sensor hands the frame to the depth net's control.
+    pub fn has_depth_net_fallback(&self) -> bool {
+        self.fallback().is_some()
+    }
+
+    /// Sets the depth-net fallback in `varmap` (the head's own) from the depth
+    /// net's control tensors `control.fc{1,2}.{weight,bias}` (depth-train's
+    /// names, [`crate::models::DepthNet::control_tensors`]).
+    pub fn set_gate_fallback(&self, varmap: &VarMap, control: &[(String, Tensor)]) -> Result<()> {
+        if self.fallback().is_none() {
+            bail!("fusion head: only a gated health head with gate_fallback = \"depth-net\" has a fallback")
+        }
+        let data = varmap
+            .data()
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+        for name in FALLBACK_TENSORS {
+            let key = format!("{HEALTH_PREFIX}.gate.{name}");
+            let want = name.replacen("fallback.", "control.", 1);
+            let Some((_, t)) = control.iter().find(|(n, _)| *n == want) else {
+                bail!("fusion head: the depth net has no {want}")
+            };
+            let Some(var) = data.get(&key) else {
+                bail!("fusion head: {key} is not in this head's VarMap")
+            };
+            if var.dims() != t.dims() {
+                bail!(
+                    "fusion head: {key} is {:?} but the depth net's {want} is {:?}",
+                    var.dims(),
+                    t.dims()
+                )
+            }
+            var.set(t)?;
+        }
+        Ok(())
+    }
+
     /// Whether the head has a health gate.
     pub fn has_gate(&self) -> bool {
         matches!(&self.head, Head::HealthConditional { consts, .. } if consts.gate.is_some())
@@ -683,6 +791,7 @@ impl FusionHead {
                 embedding.dims()
             )
         }
+        let ungated_depth = depth;
         // The health gate first: a gated sensor's raw input becomes the
         // blank one, and everything below sees only that.
         let gated;
@@ -761,8 +870,24 @@ impl FusionHead {
                 (p_d.broadcast_mul(&w_d)? + p_e.broadcast_mul(&w_e)?)? // [B, P]
             }
         };
+        let mut steer = self.control.forward(&x)?; // -> [B, 1]
+        if let (Some(fallback), Some(margin)) = (self.fallback(), &gate) {
+            // A frame whose RGB is gated steers by the depth net's control on
+            // its own depth features, unless its depth is gated too and by a
+            // wider margin (the sensor the gate doubts less steers; both
+            // margins are standardised signals minus a threshold). Any other
+            // frame, a depth-gated one included, keeps the head's output
+            // (there is no RGB-only model besides the head).
+            let (m_depth, m_rgb) = (margin.narrow(1, 0, 1)?, margin.narrow(1, 1, 1)?);
+            let rgb_gated = m_rgb.gt(0f32)?; // u8 [B, 1]
+            let depth_trusted_more = m_depth.le(&m_rgb)?;
+            let use_depth_net = (rgb_gated * depth_trusted_more)?;
+            // The raw depth features, not the gate's blank replacement.
+            let depth_net = fallback.forward(ungated_depth)?; // [B, 5] -> [B, 1]
+            steer = use_depth_net.where_cond(&depth_net, &steer)?;
+        }
         let out = FusionOutput {
-            steer: self.control.forward(&x)?, // -> [B, 1]
+            steer,
             multipliers,
             conditional,
             health,

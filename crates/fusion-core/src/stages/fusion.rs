@@ -101,6 +101,11 @@ pub fn load_producers(cfg: &FusionTrainConfig, config_path: &Path) -> Result<Pro
         &cfg.depth.prefix,
         "depth",
     )?;
+    // The health gate's depth-net fallback steers with the depth net's own
+    // control layers, copied into the head.
+    if cfg.head.fallback() == Some(fusion::GateFallback::DepthNet) {
+        load_prefixed(&cfg.depth.weights, &depth_vm, "control", "control", "depth")?;
+    }
     if let Some(v) = depth_file.metadata.get(MAX_DEPTH_KEY) {
         let trained: f32 = v.parse().map_err(|_| {
             Error::weights(
@@ -531,6 +536,9 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
         head.set_health_fit(&varmap, &fit)?;
         if let Some(fa) = cfg.head.gate_false_alarm {
             let line = fit_gate(&head, &varmap, &bank, &split.train, fa)?;
+            if head.has_depth_net_fallback() {
+                head.set_gate_fallback(&varmap, &producers.depth.control_tensors())?;
+            }
             opts.reporter.line(format!("{STAGE:<6} {line}"));
         }
     }
