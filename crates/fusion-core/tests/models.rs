@@ -472,10 +472,11 @@ fn a_gated_rgb_row_steers_by_the_depth_net_and_every_other_row_by_the_head() {
     let margins = flat(out.gate.as_ref().unwrap());
     let (steer, head_steer) = (flat(&out.steer), flat(&own.steer));
     let depth_steer = flat(&depth_net.control(&d).unwrap());
-    let mut cases = [0usize; 2];
+    let (mut cases, mut both_gated) = ([0usize; 2], 0);
     for i in 0..b {
-        let (md, me) = (margins[2 * i], margins[2 * i + 1]);
-        if me > 0.0 && md <= me {
+        let (depth_gated, rgb_gated) = (margins[2 * i] > 0.0, margins[2 * i + 1] > 0.0);
+        both_gated += usize::from(depth_gated && rgb_gated);
+        if rgb_gated {
             cases[0] += 1;
             assert_eq!(steer[i], depth_steer[i], "row {i}: the depth net's steer");
         } else {
@@ -484,6 +485,7 @@ fn a_gated_rgb_row_steers_by_the_depth_net_and_every_other_row_by_the_head() {
         }
     }
     assert!(cases[0] > 0 && cases[1] > 0, "{cases:?}");
+    assert!(both_gated > 0, "no row with both sensors gated");
     // The fallback's constants are never trained.
     assert!(!fusion::is_trained("health.gate.fallback.fc1.weight"));
 }

@@ -873,18 +873,14 @@ impl FusionHead {
         let mut steer = self.control.forward(&x)?; // -> [B, 1]
         if let (Some(fallback), Some(margin)) = (self.fallback(), &gate) {
             // A frame whose RGB is gated steers by the depth net's control on
-            // its own depth features, unless its depth is gated too and by a
-            // wider margin (the sensor the gate doubts less steers; both
-            // margins are standardised signals minus a threshold). Any other
-            // frame, a depth-gated one included, keeps the head's output
-            // (there is no RGB-only model besides the head).
-            let (m_depth, m_rgb) = (margin.narrow(1, 0, 1)?, margin.narrow(1, 1, 1)?);
-            let rgb_gated = m_rgb.gt(0f32)?; // u8 [B, 1]
-            let depth_trusted_more = m_depth.le(&m_rgb)?;
-            let use_depth_net = (rgb_gated * depth_trusted_more)?;
-            // The raw depth features, not the gate's blank replacement.
+            // its own depth features, even when its depth is gated too (the
+            // head would then see two blank inputs: a constant that ignores
+            // the road). A frame with only its depth gated keeps the head's
+            // output (there is no RGB-only model besides the head).
+            let rgb_gated = margin.narrow(1, 1, 1)?.gt(0f32)?; // u8 [B, 1]
+                                                               // The raw depth features, not the gate's blank replacement.
             let depth_net = fallback.forward(ungated_depth)?; // [B, 5] -> [B, 1]
-            steer = use_depth_net.where_cond(&depth_net, &steer)?;
+            steer = rgb_gated.where_cond(&depth_net, &steer)?;
         }
         let out = FusionOutput {
             steer,
