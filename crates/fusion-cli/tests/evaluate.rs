@@ -203,6 +203,10 @@ fn report_recomputes_from_predictions_and_is_deterministic() {
         "conditional: C",
         "health: rgb_mahalanobis",
         "health: scale",
+        // The cross-sensor signal, for every head.
+        "multiplier: disagreement",
+        "conditional: disagreement",
+        "health: disagreement",
     ] {
         assert!(signals.contains(&want), "{want} not in {signals:?}");
     }

@@ -16,6 +16,12 @@
 //! much as one that rises. AUROC: clean samples (negatives) against the same
 //! samples under the failure (positives; for a weather, that weather's
 //! samples), [`crate::eval::metrics::auroc`].
+//!
+//! Beside each head's own status signals, the cross-sensor `disagreement`
+//! ([`disagreement`]): how far the steer the RGB input implies (the head
+//! with depth blanked) lies from the one the depth input implies (the depth
+//! net), scored as it stands: the one signal that could see a valid image or
+//! depth map from elsewhere (swapped RGB, a frozen depth frame).
 
 use candle_core::Device;
 
@@ -168,6 +174,9 @@ pub struct HeadOut {
     pub scale: Option<Vec<f64>>,
     /// Health gate margins `[depth, RGB]` per sample (> 0: gated).
     pub gate: Option<Vec<Vec<f64>>>,
+    /// Cross-sensor disagreement per sample ([`disagreement`]); set by the
+    /// catalogue for the first seed of each model entry.
+    pub disagreement: Option<Vec<f64>>,
 }
 
 fn rows_of(t: &candle_core::Tensor) -> Result<Vec<Vec<f64>>> {
@@ -198,7 +207,32 @@ pub fn predict(head: &FusionHead, bank: &SensorBank, picks: &[(Pick, Pick)]) -> 
             None => None,
         },
         gate: out.gate.as_ref().map(rows_of).transpose()?,
+        disagreement: None,
     })
+}
+
+/// The cross-sensor disagreement of `head` on the rows `picks` of `bank`:
+/// per sample `|s_rgb - s_depth|`, the steer the RGB input implies (the head
+/// with its depth input blanked) against the steer the depth input implies
+/// (the depth net), both clamped to [-1, 1] as driving applies them. Two
+/// working sensors of one frame agree about the road; an RGB image from
+/// elsewhere (swapped) or a depth map from another moment (frozen) is valid
+/// on its own but disagrees with the other sensor, which no per-sensor
+/// signal can see.
+pub fn disagreement(
+    head: &FusionHead,
+    depth_net: &DepthNet,
+    bank: &SensorBank,
+    picks: &[(Pick, Pick)],
+) -> Result<Vec<f64>> {
+    let rgb_picks: Vec<(Pick, Pick)> = picks.iter().map(|&(_, r)| (Pick::Blank, r)).collect();
+    let s_rgb = predict(head, bank, &rgb_picks)?.steer;
+    let s_depth = predict_depth_net(depth_net, bank, picks)?;
+    Ok(s_rgb
+        .iter()
+        .zip(&s_depth)
+        .map(|(a, b)| (a.clamp(-1.0, 1.0) - b.clamp(-1.0, 1.0)).abs())
+        .collect())
 }
 
 /// The stage-2 depth net (perception + control) on the depth rows of `picks`.
@@ -322,8 +356,19 @@ fn status_signals(out: &HeadOut) -> Vec<(String, Vec<Vec<f64>>, bool)> {
             false,
         ));
     }
+    if let Some(d) = &out.disagreement {
+        // 0 is full agreement: the value itself is the score.
+        s.push((
+            DISAGREEMENT.into(),
+            d.iter().map(|&v| vec![v]).collect(),
+            true,
+        ));
+    }
     s
 }
+
+/// Name of the cross-sensor disagreement in the detection table.
+pub const DISAGREEMENT: &str = "disagreement";
 
 /// Names of the gate's two margins in the detection table.
 const GATE_SIGNALS: [&str; 2] = ["gate_depth", "gate_rgb"];
@@ -386,6 +431,18 @@ pub fn run(inp: &Inputs<'_>) -> Result<Catalogue> {
                 .map(|h| predict(h.head, set.bank, &p))
                 .collect::<Result<_>>()?,
         );
+    }
+    // The cross-sensor disagreement of each entry's first seed (detection
+    // scores the first seed only).
+    for (ci, c) in cases.iter().enumerate() {
+        let set = set_of(c);
+        let p = picks(c, set);
+        for e in 0..inp.models.len() {
+            if let Some(hi) = inp.heads.iter().position(|h| h.entry == e) {
+                let d = disagreement(inp.heads[hi].head, inp.depth_net, set.bank, &p)?;
+                outs[ci][hi].disagreement = Some(d);
+            }
+        }
     }
     let mut rows = Vec::new();
     for (ci, c) in cases.iter().enumerate() {

@@ -526,7 +526,8 @@ impl Catalogue {
         let _ = writeln!(
             w,
             "\n## Failed-sensor detection (AUROC)\n\nScore: distance of the signal from its median on the clean {} \
-             samples; AUROC of clean (negative) against failed (positive) samples; 0.5 = chance. \
+             samples (the gate margins and the cross-sensor `disagreement`, |steer of the head with depth blanked - \
+             steer of the depth net|: the value itself); AUROC of clean (negative) against failed (positive) samples; 0.5 = chance. \
              First seed of each head.\n",
             self.base_weather
         );
