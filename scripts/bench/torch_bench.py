@@ -22,7 +22,7 @@ import time
 import torch
 import torch.nn.functional as F
 
-from torch_models import DepthNet, FusionHead, SegNet
+from torch_models import DepthNet, FusionHead, HealthHead, SegNet, mean_entropy
 
 SIDE, N_CLASSES = 128, 8
 
@@ -83,7 +83,7 @@ def run(args, threads):
     torch.manual_seed(args.seed)
     gen = torch.Generator().manual_seed(args.seed)
     cells = []
-    for stage in [s for s in args.stages if s != "fusion-infer"]:
+    for stage in [s for s in args.stages if s not in ("fusion-infer", "health-infer")]:
         for b in args.batch:
             step = train_step(stage, b, gen)
             warm, step_s, total = measure(args.warmup, args.seconds, args.min_steps, step)
@@ -111,8 +111,30 @@ def run(args, threads):
                        p90_ms=quantile(step_s, 0.9) * 1e3, runs=len(step_s), warmup_runs=warm)
         print(f"  fusion-infer batch    1  threads {threads}  median {latency['median_ms']:.3f} ms"
               f"  p90 {latency['p90_ms']:.3f} ms  ({len(step_s)} runs)", file=sys.stderr)
+    health_latency = None
+    if "health-infer" in args.stages:
+        # The gated health head with its signals, as crates/fusion-core/src/bench/workloads.rs.
+        seg, depth, head = SegNet(N_CLASSES).eval(), DepthNet().eval(), HealthHead().eval()
+        rgb = torch.rand(1, 3, SIDE, SIDE, generator=gen)
+        dep = torch.rand(1, 1, SIDE, SIDE, generator=gen)
+
+        def infer_health():
+            with torch.inference_mode():
+                e = seg.encode(rgb)
+                entropy = mean_entropy(seg.decoder(e))
+                probes = torch.stack([entropy, (dep <= 0).float().mean().reshape(1),
+                                      (dep >= 1).float().mean().reshape(1)], 1)
+                steer, _ = head(depth.features(dep), e, probes)
+                return steer.tolist()
+
+        warm, step_s, _ = measure(args.warmup, args.seconds, args.latency_runs, infer_health)
+        health_latency = dict(threads=threads, median_ms=quantile(step_s, 0.5) * 1e3,
+                              p90_ms=quantile(step_s, 0.9) * 1e3, runs=len(step_s), warmup_runs=warm)
+        print(f"  health-infer batch    1  threads {threads}  median {health_latency['median_ms']:.3f} ms"
+              f"  p90 {health_latency['p90_ms']:.3f} ms  ({len(step_s)} runs)", file=sys.stderr)
     return dict(framework="torch", version=f"torch {torch.__version__}", threads=threads,
-                reported_threads=torch.get_num_threads(), cells=cells, latency=latency)
+                reported_threads=torch.get_num_threads(), cells=cells, latency=latency,
+                health_latency=health_latency)
 
 
 def run_isolated(threads):
@@ -171,7 +193,7 @@ def main():
     p.add_argument("--warmup", type=float, default=1.0)
     p.add_argument("--min-steps", type=int, default=2)
     p.add_argument("--latency-runs", type=int, default=50)
-    p.add_argument("--stages", type=lambda s: s.split(","), default=["depth", "seg", "fusion", "fusion-infer"])
+    p.add_argument("--stages", type=lambda s: s.split(","), default=["depth", "seg", "fusion", "fusion-infer", "health-infer"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="write {runs: [...]} here")
     p.add_argument("--check", metavar="DIR", help="strict-load and compare against `bench --export-dir DIR`")

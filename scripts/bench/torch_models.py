@@ -146,3 +146,86 @@ class FusionHead(nn.Module):
         f = torch.cat([d, e], 1)  # [B, 69], depth first
         c = self.conditional(f)  # [B, S]
         return self.control(torch.cat([f, c], 1))  # [B, 1]
+
+
+class Stats(nn.Module):
+    """A sensor's feature distribution: mean and precision (the head's health.{embedding,depth})."""
+
+    def __init__(self, dim):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("precision", torch.zeros(dim, dim))
+
+    def log_distance(self, x):
+        """ln(1 + D^2 / dim), D the Mahalanobis distance: [B, dim] -> [B, 1]."""
+        c = x - self.mean
+        d2 = ((c @ self.precision) * c).sum(1, keepdim=True).clamp_min(0)
+        return torch.log1p(d2 / x.shape[1])
+
+
+class GateSide(nn.Module):
+    def __init__(self, features, n_probes, features_name):
+        super().__init__()
+        self.register_buffer("threshold", torch.full((1,), torch.finfo(torch.float32).max))
+        self.register_buffer(features_name, torch.zeros(features))
+        self.register_buffer("blank_probes", torch.zeros(n_probes))
+
+
+class Gate(nn.Module):
+    def __init__(self, depth_dim=5, embedding_dim=64):
+        super().__init__()
+        self.depth = GateSide(depth_dim, 2, "blank_features")
+        self.rgb = GateSide(embedding_dim, 1, "blank_embedding")
+        self.fallback = Control(depth_dim, 10)  # the depth net's control layers
+
+
+class Health(nn.Module):
+    def __init__(self, depth_dim=5, embedding_dim=64):
+        super().__init__()
+        self.embedding, self.depth = Stats(embedding_dim), Stats(depth_dim)
+        self.signals = Standardise(5)
+        self.gate = Gate(depth_dim, embedding_dim)
+
+    def standardised(self, d, e, q):
+        """[B, 5]: rgb_mahalanobis, seg_entropy, depth_mahalanobis, depth_invalid, depth_far."""
+        raw = torch.cat([self.embedding.log_distance(e), q[:, :1], self.depth.log_distance(d), q[:, 1:]], 1)
+        return self.signals(raw)
+
+
+class HealthHead(nn.Module):
+    """health-conditional with certainty, the gate and its depth-net fallback
+    (configs/*/fusion-health-gate.toml, S = 16), as models/fusion.rs."""
+
+    def __init__(self, depth_dim=5, embedding_dim=64, cond_size=16):
+        super().__init__()
+        f = depth_dim + embedding_dim
+        self.standardise = InputStats(depth_dim, embedding_dim)
+        self.conditional = Conditional(f + 5, 10, cond_size)
+        self.control = Control(f + cond_size, 10)
+        self.certainty = Control(f + cond_size + 5, 10)
+        self.health = Health(depth_dim, embedding_dim)
+
+    def forward(self, d, e, q):
+        g = self.health.gate
+        h = self.health.standardised(d, e, q)
+        m_depth = h[:, 2:].amax(1, keepdim=True) - g.depth.threshold
+        m_rgb = h[:, :2].amax(1, keepdim=True) - g.rgb.threshold
+        gd, ge = m_depth > 0, m_rgb > 0
+        dg = torch.where(gd, g.depth.blank_features, d)
+        eg = torch.where(ge, g.rgb.blank_embedding, e)
+        qg = torch.cat([torch.where(ge, g.rgb.blank_probes, q[:, :1]),
+                        torch.where(gd, g.depth.blank_probes, q[:, 1:])], 1)
+        h = self.health.standardised(dg, eg, qg).clamp(-10, 10)
+        f = torch.cat([self.standardise.depth(dg), self.standardise.embedding(eg)], 1)
+        c = self.conditional(torch.cat([f, h], 1))
+        x = torch.cat([f, c], 1)
+        steer = self.control(x)
+        log_b = self.certainty(torch.cat([x, h], 1)).clamp(-15, 3)
+        steer = torch.where(ge & (m_depth <= m_rgb), g.fallback(d), steer)
+        return steer, log_b
+
+
+def mean_entropy(logits):
+    """Mean per-pixel entropy (nats) of the class softmax: [B, C, H, W] -> [B]."""
+    logp = F.log_softmax(logits, 1)
+    return -(logp.exp() * logp).sum(1).flatten(1).mean(1)

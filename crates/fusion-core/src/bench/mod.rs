@@ -12,6 +12,11 @@
 //!   server (`serve`), over loopback TCP and a Unix socket (candle only).
 //! - `fusion-infer`: batch-1 latency of the full fusion step (seg encoder + depth
 //!   perception + head), median and p90.
+//! - `health-infer`: the same for the shipped gated health head
+//!   (`configs/*/fusion-health-gate.toml`) with its health signals: seg
+//!   encoder and decoder (the entropy), depth perception and the depth
+//!   fractions, then the head (Mahalanobis distances, gate, depth-net
+//!   fallback, certainty), as `eval::policy::steer_frame` computes a frame.
 //!
 //! Timing ([`timing::measure`]): warm-up for at least one step and `warmup`
 //! seconds, then timed steps until `seconds` have passed (and at least

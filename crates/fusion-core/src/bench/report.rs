@@ -22,16 +22,20 @@ pub enum Stage {
     Fusion,
     /// Batch-1 latency of the full fusion step.
     FusionInfer,
+    /// Batch-1 latency of the gated health head's step with its health
+    /// signals (seg decoder entropy, Mahalanobis distances, depth fractions).
+    HealthInfer,
     /// Batch-1 round trip of one frame through the policy server (candle only).
     Serve,
 }
 
 impl Stage {
-    pub const ALL: [Stage; 5] = [
+    pub const ALL: [Stage; 6] = [
         Stage::Depth,
         Stage::Seg,
         Stage::Fusion,
         Stage::FusionInfer,
+        Stage::HealthInfer,
         Stage::Serve,
     ];
     pub const TRAIN: [Stage; 3] = [Stage::Depth, Stage::Seg, Stage::Fusion];
@@ -42,6 +46,7 @@ impl Stage {
             Stage::Seg => "seg",
             Stage::Fusion => "fusion",
             Stage::FusionInfer => "fusion-infer",
+            Stage::HealthInfer => "health-infer",
             Stage::Serve => "serve",
         }
     }
@@ -133,6 +138,9 @@ pub struct ThreadRun {
     pub kernels: Option<crate::ops::Kernels>,
     pub cells: Vec<CellResult>,
     pub latency: Option<LatencyResult>,
+    /// Batch-1 latency of the health step (`health-infer`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub health_latency: Option<LatencyResult>,
     /// The policy server's round trips (absent for torch).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub serve: Vec<ServeLatency>,
@@ -236,17 +244,25 @@ impl BenchReport {
                 }
             }
         }
-        let lat: Vec<_> = self
-            .runs
-            .iter()
-            .filter_map(|r| r.latency.as_ref().map(|l| (kernels_name(r), l)))
-            .collect();
-        if !lat.is_empty() {
+        type Pick = fn(&ThreadRun) -> Option<&LatencyResult>;
+        let latencies: [(&str, Pick); 2] = [
+            ("fusion-infer", |r| r.latency.as_ref()),
+            ("health-infer", |r| r.health_latency.as_ref()),
+        ];
+        for (name, get) in latencies {
+            let lat: Vec<_> = self
+                .runs
+                .iter()
+                .filter_map(|r| get(r).map(|l| (kernels_name(r), l)))
+                .collect();
+            if lat.is_empty() {
+                continue;
+            }
             let _ = writeln!(s);
             let _ = writeln!(
                 s,
                 "{:<14} {:>8} {:>8} {:>12} {:>12} {:>8}",
-                "fusion-infer", "kernels", "threads", "median ms", "p90 ms", "runs"
+                name, "kernels", "threads", "median ms", "p90 ms", "runs"
             );
             for (k, l) in lat {
                 let _ = writeln!(

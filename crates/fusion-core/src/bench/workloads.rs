@@ -71,7 +71,7 @@ pub fn train_step_flops(stage: Stage, b: usize) -> Option<f64> {
     let per_sample = match stage {
         Stage::Seg => super::roofline::seg_flops(&seg_config(Kernels::default())),
         Stage::Depth => super::roofline::depth_flops(&depth_config(Kernels::default()))?,
-        Stage::Fusion | Stage::FusionInfer | Stage::Serve => return None,
+        Stage::Fusion | Stage::FusionInfer | Stage::HealthInfer | Stage::Serve => return None,
     };
     Some(per_sample * b as f64)
 }
@@ -119,7 +119,7 @@ pub fn train_step(stage: Stage, b: usize, seed: u64, kernels: Kernels) -> Result
                 Ok(loss.to_scalar::<f32>()?)
             })
         }
-        Stage::FusionInfer | Stage::Serve => {
+        Stage::FusionInfer | Stage::HealthInfer | Stage::Serve => {
             return Err(Error::flag(
                 "stages",
                 format!(
@@ -163,6 +163,77 @@ impl FusionModels {
     }
 }
 
+/// The shipped gated health head (`configs/*/fusion-health-gate.toml`:
+/// S = 16, certainty, the gate with its depth-net fallback) and the
+/// producers its health signals need (the seg decoder, for the entropy).
+pub struct HealthModels {
+    pub seg: SegNet,
+    pub depth: DepthNet,
+    pub head: FusionHead,
+}
+
+/// The head config of `configs/*/fusion-health-gate.toml`.
+pub fn health_config() -> FusionConfig {
+    FusionConfig {
+        mode: crate::models::FusionMode::HealthConditional,
+        cond_size: 16,
+        certainty: true,
+        gate_false_alarm: Some(0.005),
+        ..Default::default()
+    }
+}
+
+impl HealthModels {
+    /// Seeded random weights; the health constants keep their neutral
+    /// initial values (the cost of every operation is the same).
+    pub fn new(seed: u64, kernels: Kernels) -> Result<Self> {
+        let (_, seg) = build(seed, |vb| SegNet::new(&seg_config(kernels), vb))?;
+        let (_, depth) = build(seed + 1, |vb| DepthNet::new(&depth_config(kernels), vb))?;
+        let (_, head) = build(seed + 2, |vb| FusionHead::new(&health_config(), vb))?;
+        Ok(Self {
+            seg: seg.detached(),
+            depth: depth.detached(),
+            head,
+        })
+    }
+
+    /// One frame, as `eval::policy::steer_frame` computes it: embedding,
+    /// decoder entropy, depth features and fractions, then the head
+    /// (Mahalanobis distances, gate, fallback, certainty). `[1, 1]` steer.
+    pub fn step(&self, rgb: &Tensor, depth: &Tensor) -> Result<Tensor> {
+        let e = self.seg.encode(rgb)?; // [1, 3, 128, 128] -> [1, 64]
+        let entropy = crate::models::health::mean_entropy(&self.seg.decode(&e)?)?; // [1]
+        let d = self.depth.features(depth)?; // [1, 1, 128, 128] -> [1, 5]
+        let map = depth.flatten_all()?.to_vec1::<f32>()?;
+        let [invalid, far] = crate::models::health::depth_probes(&map);
+        let q = Tensor::from_vec(vec![entropy[0], invalid, far], (1, 3), &Device::Cpu)?;
+        Ok(self.head.forward_with_probes(&d, &e, Some(&q))?.steer)
+    }
+}
+
+/// Batch-1 latency of `step` on one fixed synthetic frame.
+fn batch1_latency(
+    options: &BenchOptions,
+    threads: usize,
+    step: impl Fn(&Tensor, &Tensor) -> Result<Tensor>,
+) -> Result<LatencyResult> {
+    let mut rng = Rng::derive(options.seed, 7);
+    let rgb = uniform(&mut rng, &[1, 3, SIDE, SIDE], 0.0, 1.0)?;
+    let depth = uniform(&mut rng, &[1, 1, SIDE, SIDE], 0.0, 1.0)?;
+    let t = measure(
+        options.warmup,
+        options.seconds,
+        options.latency_runs,
+        || {
+            step(&rgb, &depth)?
+                .to_vec2::<f32>()
+                .map(|_| ())
+                .map_err(Error::from)
+        },
+    )?;
+    Ok(LatencyResult::from_timing(threads, &t))
+}
+
 /// Every measurement of `options` in this process, which runs `threads` threads.
 pub fn run_all(
     options: &BenchOptions,
@@ -192,28 +263,24 @@ pub fn run_all(
             cells.push(cell);
         }
     }
-    let latency = if options.stages.contains(&Stage::FusionInfer) {
-        let models = FusionModels::new(options.seed, kernels)?;
-        let mut rng = Rng::derive(options.seed, 7);
-        let rgb = uniform(&mut rng, &[1, 3, SIDE, SIDE], 0.0, 1.0)?;
-        let depth = uniform(&mut rng, &[1, 1, SIDE, SIDE], 0.0, 1.0)?;
-        let t = measure(
-            options.warmup,
-            options.seconds,
-            options.latency_runs,
-            || {
-                models
-                    .step(&rgb, &depth)?
-                    .to_vec2::<f32>()
-                    .map(|_| ())
-                    .map_err(Error::from)
-            },
-        )?;
-        let l = LatencyResult::from_timing(threads, &t);
+    let report = |name: &str, l: &LatencyResult| {
         reporter.status(format!(
-            "  fusion-infer {kernels:?} batch    1  threads {threads}  median {:.3} ms  p90 {:.3} ms  ({} runs)",
+            "  {name} {kernels:?} batch    1  threads {threads}  median {:.3} ms  p90 {:.3} ms  ({} runs)",
             l.median_ms, l.p90_ms, l.runs
         ));
+    };
+    let latency = if options.stages.contains(&Stage::FusionInfer) {
+        let models = FusionModels::new(options.seed, kernels)?;
+        let l = batch1_latency(options, threads, |r, d| models.step(r, d))?;
+        report("fusion-infer", &l);
+        Some(l)
+    } else {
+        None
+    };
+    let health_latency = if options.stages.contains(&Stage::HealthInfer) {
+        let models = HealthModels::new(options.seed, kernels)?;
+        let l = batch1_latency(options, threads, |r, d| models.step(r, d))?;
+        report("health-infer", &l);
         Some(l)
     } else {
         None
@@ -226,6 +293,7 @@ pub fn run_all(
         kernels: Some(kernels),
         cells,
         latency,
+        health_latency,
         // The policy server's round trips: filled in by `bench::run_worker`.
         serve: Vec::new(),
         peak: super::roofline::measure_peak(threads),
