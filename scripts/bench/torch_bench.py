@@ -96,42 +96,39 @@ def run(args, threads):
             print(f"  {stage:<8} batch {b:>4}  threads {threads}  {cell['samples_per_s']:>9.1f} samples/s"
                   f"  ({len(step_s)} steps)", file=sys.stderr)
             cells.append(cell)
-    latency = None
-    if "fusion-infer" in args.stages:
-        seg, depth, head = SegNet(N_CLASSES).eval(), DepthNet().eval(), FusionHead().eval()
+    def batch1(name, head, infer):
+        """Batch-1 latency of `infer(seg, depth, head, rgb, dep)` on one fixed synthetic frame."""
+        seg, depth = SegNet(N_CLASSES).eval(), DepthNet().eval()
+        head = head.eval()
         rgb = torch.rand(1, 3, SIDE, SIDE, generator=gen)
         dep = torch.rand(1, 1, SIDE, SIDE, generator=gen)
 
-        def infer():
+        def step():
             with torch.inference_mode():
-                return head(depth.features(dep), seg.encode(rgb)).tolist()
+                return infer(seg, depth, head, rgb, dep).tolist()
 
-        warm, step_s, _ = measure(args.warmup, args.seconds, args.latency_runs, infer)
-        latency = dict(threads=threads, median_ms=quantile(step_s, 0.5) * 1e3,
-                       p90_ms=quantile(step_s, 0.9) * 1e3, runs=len(step_s), warmup_runs=warm)
-        print(f"  fusion-infer batch    1  threads {threads}  median {latency['median_ms']:.3f} ms"
-              f"  p90 {latency['p90_ms']:.3f} ms  ({len(step_s)} runs)", file=sys.stderr)
-    health_latency = None
-    if "health-infer" in args.stages:
+        warm, step_s, _ = measure(args.warmup, args.seconds, args.latency_runs, step)
+        lat = dict(threads=threads, median_ms=quantile(step_s, 0.5) * 1e3,
+                   p90_ms=quantile(step_s, 0.9) * 1e3, runs=len(step_s), warmup_runs=warm)
+        print(f"  {name} batch    1  threads {threads}  median {lat['median_ms']:.3f} ms"
+              f"  p90 {lat['p90_ms']:.3f} ms  ({len(step_s)} runs)", file=sys.stderr)
+        return lat
+
+    def fusion_step(seg, depth, head, rgb, dep):
+        return head(depth.features(dep), seg.encode(rgb))
+
+    def health_step(seg, depth, head, rgb, dep):
         # The gated health head with its signals, as crates/fusion-core/src/bench/workloads.rs.
-        seg, depth, head = SegNet(N_CLASSES).eval(), DepthNet().eval(), HealthHead().eval()
-        rgb = torch.rand(1, 3, SIDE, SIDE, generator=gen)
-        dep = torch.rand(1, 1, SIDE, SIDE, generator=gen)
+        e = seg.encode(rgb)
+        entropy = mean_entropy(seg.decoder(e))
+        probes = torch.stack([entropy, (dep <= 0).float().mean().reshape(1),
+                              (dep >= 1).float().mean().reshape(1)], 1)
+        steer, _ = head(depth.features(dep), e, probes)
+        return steer
 
-        def infer_health():
-            with torch.inference_mode():
-                e = seg.encode(rgb)
-                entropy = mean_entropy(seg.decoder(e))
-                probes = torch.stack([entropy, (dep <= 0).float().mean().reshape(1),
-                                      (dep >= 1).float().mean().reshape(1)], 1)
-                steer, _ = head(depth.features(dep), e, probes)
-                return steer.tolist()
-
-        warm, step_s, _ = measure(args.warmup, args.seconds, args.latency_runs, infer_health)
-        health_latency = dict(threads=threads, median_ms=quantile(step_s, 0.5) * 1e3,
-                              p90_ms=quantile(step_s, 0.9) * 1e3, runs=len(step_s), warmup_runs=warm)
-        print(f"  health-infer batch    1  threads {threads}  median {health_latency['median_ms']:.3f} ms"
-              f"  p90 {health_latency['p90_ms']:.3f} ms  ({len(step_s)} runs)", file=sys.stderr)
+    latency = batch1("fusion-infer", FusionHead(), fusion_step) if "fusion-infer" in args.stages else None
+    health_latency = (batch1("health-infer", HealthHead(), health_step)
+                      if "health-infer" in args.stages else None)
     return dict(framework="torch", version=f"torch {torch.__version__}", threads=threads,
                 reported_threads=torch.get_num_threads(), cells=cells, latency=latency,
                 health_latency=health_latency)
