@@ -22,7 +22,7 @@ import time
 import torch
 import torch.nn.functional as F
 
-from torch_models import DepthNet, FusionHead, SegNet
+from torch_models import DepthNet, FusionHead, HealthHead, SegNet, mean_entropy
 
 SIDE, N_CLASSES = 128, 8
 
@@ -83,7 +83,7 @@ def run(args, threads):
     torch.manual_seed(args.seed)
     gen = torch.Generator().manual_seed(args.seed)
     cells = []
-    for stage in [s for s in args.stages if s != "fusion-infer"]:
+    for stage in [s for s in args.stages if s not in ("fusion-infer", "health-infer")]:
         for b in args.batch:
             step = train_step(stage, b, gen)
             warm, step_s, total = measure(args.warmup, args.seconds, args.min_steps, step)
@@ -96,23 +96,42 @@ def run(args, threads):
             print(f"  {stage:<8} batch {b:>4}  threads {threads}  {cell['samples_per_s']:>9.1f} samples/s"
                   f"  ({len(step_s)} steps)", file=sys.stderr)
             cells.append(cell)
-    latency = None
-    if "fusion-infer" in args.stages:
-        seg, depth, head = SegNet(N_CLASSES).eval(), DepthNet().eval(), FusionHead().eval()
+    def batch1(name, head, infer):
+        """Batch-1 latency of `infer(seg, depth, head, rgb, dep)` on one fixed synthetic frame."""
+        seg, depth = SegNet(N_CLASSES).eval(), DepthNet().eval()
+        head = head.eval()
         rgb = torch.rand(1, 3, SIDE, SIDE, generator=gen)
         dep = torch.rand(1, 1, SIDE, SIDE, generator=gen)
 
-        def infer():
+        def step():
             with torch.inference_mode():
-                return head(depth.features(dep), seg.encode(rgb)).tolist()
+                return infer(seg, depth, head, rgb, dep).tolist()
 
-        warm, step_s, _ = measure(args.warmup, args.seconds, args.latency_runs, infer)
-        latency = dict(threads=threads, median_ms=quantile(step_s, 0.5) * 1e3,
-                       p90_ms=quantile(step_s, 0.9) * 1e3, runs=len(step_s), warmup_runs=warm)
-        print(f"  fusion-infer batch    1  threads {threads}  median {latency['median_ms']:.3f} ms"
-              f"  p90 {latency['p90_ms']:.3f} ms  ({len(step_s)} runs)", file=sys.stderr)
+        warm, step_s, _ = measure(args.warmup, args.seconds, args.latency_runs, step)
+        lat = dict(threads=threads, median_ms=quantile(step_s, 0.5) * 1e3,
+                   p90_ms=quantile(step_s, 0.9) * 1e3, runs=len(step_s), warmup_runs=warm)
+        print(f"  {name} batch    1  threads {threads}  median {lat['median_ms']:.3f} ms"
+              f"  p90 {lat['p90_ms']:.3f} ms  ({len(step_s)} runs)", file=sys.stderr)
+        return lat
+
+    def fusion_step(seg, depth, head, rgb, dep):
+        return head(depth.features(dep), seg.encode(rgb))
+
+    def health_step(seg, depth, head, rgb, dep):
+        # The gated health head with its signals, as crates/fusion-core/src/bench/workloads.rs.
+        e = seg.encode(rgb)
+        entropy = mean_entropy(seg.decoder(e))
+        probes = torch.stack([entropy, (dep <= 0).float().mean().reshape(1),
+                              (dep >= 1).float().mean().reshape(1)], 1)
+        steer, _ = head(depth.features(dep), e, probes)
+        return steer
+
+    latency = batch1("fusion-infer", FusionHead(), fusion_step) if "fusion-infer" in args.stages else None
+    health_latency = (batch1("health-infer", HealthHead(), health_step)
+                      if "health-infer" in args.stages else None)
     return dict(framework="torch", version=f"torch {torch.__version__}", threads=threads,
-                reported_threads=torch.get_num_threads(), cells=cells, latency=latency)
+                reported_threads=torch.get_num_threads(), cells=cells, latency=latency,
+                health_latency=health_latency)
 
 
 def run_isolated(threads):
@@ -171,7 +190,7 @@ def main():
     p.add_argument("--warmup", type=float, default=1.0)
     p.add_argument("--min-steps", type=int, default=2)
     p.add_argument("--latency-runs", type=int, default=50)
-    p.add_argument("--stages", type=lambda s: s.split(","), default=["depth", "seg", "fusion", "fusion-infer"])
+    p.add_argument("--stages", type=lambda s: s.split(","), default=["depth", "seg", "fusion", "fusion-infer", "health-infer"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", help="write {runs: [...]} here")
     p.add_argument("--check", metavar="DIR", help="strict-load and compare against `bench --export-dir DIR`")
