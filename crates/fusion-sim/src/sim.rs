@@ -12,7 +12,7 @@ use crate::frame::Frame;
 use crate::lights::TrafficLights;
 use crate::render::{Renderer, ViewPose};
 use crate::rng::Rng;
-use crate::town::{Route, Town, TownConfig};
+use crate::town::{RerouteLength, Route, Town, TownConfig};
 use crate::track::{Track, TrackConfig, Turn};
 use crate::traffic::{Footprint, Traffic, TrafficConfig, UserKind};
 use crate::vehicle::{Pedals, VehicleConfig, VehicleState};
@@ -21,6 +21,8 @@ use crate::world::World;
 
 /// Random stream of the road users of a drive.
 const TRAFFIC_STREAM: u64 = 0x7472_6166_6669_6300;
+/// Stream of a re-routed drive's later exits, road users and lights.
+const REROUTE_STREAM: u64 = 0x7265_726f_7574_6500;
 
 /// Everything that shapes a simulated drive except the weather and the seed.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
@@ -279,6 +281,54 @@ impl Simulator {
         }
         self.scenario = scenario;
         self.place_car();
+    }
+
+    /// Continues the drive from the street the car took out of the route's
+    /// junction `index` (heading `k_out`, in the town's +x, +y, -x, -y
+    /// order) instead of the route's exit: the route becomes
+    /// [`Town::reroute`]'s (its later exits drawn from a stream of the
+    /// world seed, the junction and the street), the autopilot plans along
+    /// it, the lights of the later junctions are placed anew and the road
+    /// users are spawned along it ahead of the car (they lie along the
+    /// route, as at the start). The car, its arc length and the scenery
+    /// stay. False (nothing changed) on the staircase or when `k_out` is
+    /// not a legal exit of that junction.
+    pub fn reroute(&mut self, index: usize, k_out: usize, turns: RerouteLength) -> bool {
+        let Some(town) = self.world.town.as_ref() else {
+            return false;
+        };
+        let route = Route {
+            track: self.world.track.clone(),
+            junctions: self.world.junctions.clone(),
+        };
+        let stream = (index as u64) << 2 | k_out as u64;
+        let mut rng = Rng::derive(self.scenario.world_seed ^ REROUTE_STREAM, stream);
+        let Some(new) = town.reroute(&route, index, k_out, turns, &mut rng) else {
+            return false;
+        };
+        self.world.track = new.track;
+        self.world.junctions = new.junctions;
+        let lane = self.lane_status();
+        if lane.lateral_offset_m.is_finite() {
+            self.s = lane.s;
+        }
+        self.autopilot = Autopilot::new(&self.world, self.s);
+        self.autopilot.update(&self.world, &self.car, self.s);
+        self.traffic = Traffic::spawn(
+            &self.world,
+            &self.cfg.traffic,
+            self.s,
+            self.footprint(),
+            &mut rng,
+        );
+        if self.cfg.traffic.traffic_lights {
+            let fresh = TrafficLights::place(&self.world, &mut rng);
+            let kept = self.lights.lights.iter().take(index + 1).copied();
+            let later = fresh.lights.into_iter().skip(index + 1);
+            self.lights.lights = kept.chain(later).collect();
+        }
+        self.redraw_dynamic();
+        true
     }
 
     pub fn set_weather(&mut self, weather: Weather) {

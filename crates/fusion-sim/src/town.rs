@@ -525,18 +525,146 @@ impl Town {
             .flat_map(|n| (0..4).map(move |k| (n, k)))
             .filter(|&(n, k)| self.arms[n][k])
             .collect();
-        let (mut node, mut k) = streets[rng.below(streets.len())];
-        let mut segments = Vec::new();
-        let mut junctions = Vec::new();
-        let mut s0 = 0.0;
+        let (node, k) = streets[rng.below(streets.len())];
+        let mut route = Route {
+            track: Track {
+                config: self.track_config.clone(),
+                segments: Vec::new(),
+            },
+            junctions: Vec::new(),
+        };
+        self.drive_on(&mut route, node, k, |s0, _| s0 >= min_length, rng);
+        route
+    }
+
+    /// The route `route` becomes when the car leaves its junction `index`
+    /// heading `k_out` (a direction in [`DIRS`] order) instead of by the
+    /// route's exit: the same road up to the junction's entry, then the
+    /// street taken, and on from there as [`Town::route`] drives (every
+    /// later exit drawn at random), until `junctions_after` more junctions
+    /// and `tail_m` metres past the last of them, and at least `min_length`.
+    /// What a CARLA car without a command does: its planner draws the next
+    /// exit wherever it is. None when `k_out` is no street of that junction,
+    /// or the way the route came in.
+    pub fn reroute(
+        &self,
+        route: &Route,
+        index: usize,
+        k_out: usize,
+        turns: RerouteLength,
+        rng: &mut Rng,
+    ) -> Option<Route> {
+        let j = route.junctions.get(index)?;
+        let node = (0..self.arms.len()).find(|&n| {
+            let p = self.node_pos(n);
+            (p[0] - j.centre[0]).abs() < 1e-6 && (p[1] - j.centre[1]).abs() < 1e-6
+        })?;
+        let (_, yaw) = route.track.pose_at(j.s_entry);
+        let k_in = (yaw / std::f64::consts::FRAC_PI_2).round().rem_euclid(4.0) as usize;
+        if k_out > 3 || !self.arms[node][k_out] || k_out == (k_in + 2) % 4 {
+            return None;
+        }
+        let mut segments: Vec<Segment> = route
+            .track
+            .segments
+            .iter()
+            .filter(|seg| seg.s0 < j.s_entry - 1e-9)
+            .copied()
+            .collect();
+        let (piece, junction) = self.junction_piece(node, k_in, k_out, j.s_entry);
+        segments.push(piece);
+        let mut out = Route {
+            track: Track {
+                config: self.track_config.clone(),
+                segments,
+            },
+            junctions: route.junctions[..index].to_vec(),
+        };
+        out.junctions.push(junction);
+        let first_after = index + 1;
+        let done = |s0: f64, junctions: &[RouteJunction]| {
+            s0 >= turns.min_length
+                && junctions.len() >= first_after + turns.junctions_after
+                && junctions
+                    .get((first_after + turns.junctions_after).saturating_sub(1))
+                    .is_some_and(|last| s0 >= last.s_exit + turns.tail_m)
+        };
+        self.drive_on(&mut out, node, k_out, done, rng);
+        Some(out)
+    }
+
+    /// The square piece of junction `node` entered heading `k_in` and left
+    /// heading `k_out` (a legal exit), starting at route arc length `s0`.
+    fn junction_piece(
+        &self,
+        node: usize,
+        k_in: usize,
+        k_out: usize,
+        s0: f64,
+    ) -> (Segment, RouteJunction) {
+        let exits = self.legal_exits(node, k_in);
+        let exit = exits
+            .iter()
+            .find(|&&(_, k)| k == k_out)
+            .map_or(Exit::Straight, |&(e, _)| e);
+        let c = self.config.junction_half_size(&self.track_config);
+        let piece = if exit == Exit::Straight {
+            let p = self.node_pos(node);
+            let d = DIRS[k_in].map(|x| x as f64);
+            Segment {
+                start: [p[0] - d[0] * c, p[1] - d[1] * c],
+                start_yaw: dir_yaw(k_in),
+                length: 2.0 * c,
+                s0,
+                curvature: 0.0,
+            }
+        } else {
+            self.turn(node, k_in, k_out, c, s0)
+        };
+        let junction = RouteJunction {
+            centre: self.node_pos(node),
+            s_entry: s0,
+            s_exit: piece.end_s(),
+            exit,
+            legal_exits: exits.len() as u8,
+        };
+        (piece, junction)
+    }
+
+    /// The legal exits of junction `node` entered heading `k_in`, in a
+    /// fixed order (so that a draw among them is reproducible).
+    fn legal_exits(&self, node: usize, k_in: usize) -> Vec<(Exit, usize)> {
+        [
+            (Exit::Left, (k_in + 3) % 4),
+            (Exit::Straight, k_in),
+            (Exit::Right, (k_in + 1) % 4),
+        ]
+        .into_iter()
+        .filter(|&(_, j)| self.arms[node][j])
+        .collect()
+    }
+
+    /// Extends `route` from node `node` along street direction `k` until
+    /// `done(route length, junctions)` holds after a street: corners and
+    /// through-nodes have one way on, every junction's exit is drawn from
+    /// `rng` among its legal ones.
+    fn drive_on(
+        &self,
+        route: &mut Route,
+        mut node: usize,
+        mut k: usize,
+        done: impl Fn(f64, &[RouteJunction]) -> bool,
+        rng: &mut Rng,
+    ) {
+        let mut s0 = route.track.length();
         loop {
             let street = self.street(node, k, s0);
             s0 = street.end_s();
             if street.length > 0.0 {
-                segments.push(street);
+                route.track.segments.push(street);
             }
             node = self.neighbour(node, k);
-            if s0 >= min_length {
+            if done(s0, &route.junctions) {
                 break;
             }
             let k_in = k;
@@ -548,55 +676,31 @@ impl Town {
                         .expect("a corner has two arms");
                     let arc = self.turn(node, k_in, k, r, s0);
                     s0 = arc.end_s();
-                    segments.push(arc);
+                    route.track.segments.push(arc);
                 }
                 NodeKind::Junction => {
-                    // Legal exits in a fixed order, so the draw is reproducible.
-                    let exits: Vec<(Exit, usize)> = [
-                        (Exit::Left, (k_in + 3) % 4),
-                        (Exit::Straight, k_in),
-                        (Exit::Right, (k_in + 1) % 4),
-                    ]
-                    .into_iter()
-                    .filter(|&(_, j)| self.arms[node][j])
-                    .collect();
-                    let (exit, k_out) = exits[rng.below(exits.len())];
-                    let c = self.config.junction_half_size(&self.track_config);
-                    let s_entry = s0;
-                    let piece = if exit == Exit::Straight {
-                        let p = self.node_pos(node);
-                        let d = DIRS[k_in].map(|x| x as f64);
-                        Segment {
-                            start: [p[0] - d[0] * c, p[1] - d[1] * c],
-                            start_yaw: dir_yaw(k_in),
-                            length: 2.0 * c,
-                            s0,
-                            curvature: 0.0,
-                        }
-                    } else {
-                        self.turn(node, k_in, k_out, c, s0)
-                    };
+                    let exits = self.legal_exits(node, k_in);
+                    let (_, k_out) = exits[rng.below(exits.len())];
+                    let (piece, junction) = self.junction_piece(node, k_in, k_out, s0);
                     s0 = piece.end_s();
-                    segments.push(piece);
-                    junctions.push(RouteJunction {
-                        centre: self.node_pos(node),
-                        s_entry,
-                        s_exit: s0,
-                        exit,
-                        legal_exits: exits.len() as u8,
-                    });
+                    route.track.segments.push(piece);
+                    route.junctions.push(junction);
                     k = k_out;
                 }
             }
         }
-        Route {
-            track: Track {
-                config: self.track_config.clone(),
-                segments,
-            },
-            junctions,
-        }
     }
+}
+
+/// How far [`Town::reroute`] extends a route past the junction it leaves.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RerouteLength {
+    /// The new route is at least this long, metres.
+    pub min_length: f64,
+    /// Junctions it must pass after the one left.
+    pub junctions_after: usize,
+    /// Road past the last of those, metres.
+    pub tail_m: f64,
 }
 
 /// Whether every node is reachable from node 0 over `arms`.
@@ -785,6 +889,75 @@ mod tests {
         assert!((j.ground_offset([9.5, 2.0], h).unwrap() - 2.0).abs() < 1e-9);
         assert!((j.ground_offset([9.5, 5.0], h).unwrap() - 5.0).abs() < 1e-9);
         assert_eq!(j.ground_offset([10.0, 0.0], h), None);
+    }
+
+    /// A route re-planned at a junction through another exit keeps the road
+    /// up to the junction, leaves it by the street asked for, stays
+    /// continuous with its right lane on the road, and goes through the
+    /// junctions and the tail asked for; the way back and a closed side are
+    /// refused.
+    #[test]
+    fn a_rerouted_route_continues_from_the_street_taken() {
+        let (mut taken, mut refused) = (0, 0);
+        for seed in 0..10 {
+            let town = town(seed);
+            let route = town.route(600.0, &mut Rng::new(seed + 7));
+            for (index, j) in route.junctions.iter().enumerate().take(3) {
+                let node = (0..town.arms.len())
+                    .find(|&n| town.node_pos(n) == j.centre)
+                    .expect("a node");
+                let (_, yaw) = route.track.pose_at(j.s_entry);
+                let k_in = (yaw / std::f64::consts::FRAC_PI_2).round().rem_euclid(4.0) as usize;
+                for k_out in 0..4 {
+                    let turns = RerouteLength {
+                        min_length: 0.0,
+                        junctions_after: 2,
+                        tail_m: 40.0,
+                    };
+                    let new = town.reroute(&route, index, k_out, turns, &mut Rng::new(seed));
+                    if !town.arms[node][k_out] || k_out == (k_in + 2) % 4 {
+                        assert!(new.is_none(), "seed {seed}: junction {index} side {k_out}");
+                        refused += 1;
+                        continue;
+                    }
+                    let new = new.expect("a legal exit");
+                    // The same road and junctions up to this one.
+                    assert_eq!(new.junctions[..index], route.junctions[..index]);
+                    let before = route
+                        .track
+                        .segments
+                        .iter()
+                        .filter(|g| g.s0 < j.s_entry - 1e-9);
+                    assert!(before.zip(&new.track.segments).all(|(a, b)| a == b));
+                    // Left by the street asked for, then through the rest.
+                    let nj = new.junctions[index];
+                    assert_eq!((nj.centre, nj.s_entry), (j.centre, j.s_entry));
+                    let (_, out_yaw) = new.track.pose_at(nj.s_exit + 0.5);
+                    let k = (out_yaw / std::f64::consts::FRAC_PI_2)
+                        .round()
+                        .rem_euclid(4.0);
+                    assert_eq!(k as usize, k_out, "seed {seed}: junction {index}");
+                    assert!(new.junctions.len() >= index + 3);
+                    assert!(new.track.length() >= new.junctions[index + 2].s_exit + 40.0);
+                    for pair in new.track.segments.windows(2) {
+                        let (end, _) = pair[0].pose_at(pair[0].length);
+                        assert!((end[0] - pair[1].start[0]).abs() < 1e-9, "{pair:?}");
+                        assert!((end[1] - pair[1].start[1]).abs() < 1e-9, "{pair:?}");
+                    }
+                    let mut s = j.s_entry;
+                    while s < new.track.length() {
+                        let (p, _) = new.track.point_at(s, town.track_config.right_lane_offset());
+                        assert!(town.on_road(p), "seed {seed}: s {s:.1} off road");
+                        s += 1.0;
+                    }
+                    taken += 1;
+                }
+            }
+        }
+        assert!(
+            taken > 40 && refused > 20,
+            "{taken} taken, {refused} refused"
+        );
     }
 
     #[test]

@@ -256,6 +256,32 @@ pub struct DriveConfig {
     /// In a town: how many of the route's junctions after the start a drive
     /// goes through (all the route has, if fewer). Unused on the staircase.
     pub junctions: u32,
+    /// In a town: which exits of a junction a drive accepts (docs/evaluation.md).
+    pub route: RouteMode,
+}
+
+/// Which exits of a junction a closed-loop drive in a town accepts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RouteMode {
+    /// Only the exit the expert drew when the data were recorded: another
+    /// legal exit ends the drive as a wrong exit.
+    Expert,
+    /// Any legal exit: the route continues from the street the car took,
+    /// as a CARLA car without a command drives. The default: the model is
+    /// never told the route.
+    #[default]
+    Free,
+}
+
+impl RouteMode {
+    /// The name used in configs and reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            RouteMode::Expert => "expert",
+            RouteMode::Free => "free",
+        }
+    }
 }
 
 impl Default for DriveConfig {
@@ -264,6 +290,7 @@ impl Default for DriveConfig {
             max_steps: 200,
             exit_margin_m: 15.0,
             junctions: 3,
+            route: RouteMode::Free,
         }
     }
 }

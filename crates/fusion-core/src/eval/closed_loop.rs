@@ -8,14 +8,18 @@
 //! A drive succeeds when the car gets `exit_margin_m` past the end of the
 //! last of them within the step budget without its centre ever leaving its
 //! lane, without a side of the car ever touching a curb and without a
-//! collision. The model, never told the route, must guess each exit: when it
-//! leaves a junction by another legal exit the drive counts a **wrong exit**
-//! (not a crash) and ends there, since the route's goal, its lane status,
-//! traffic and lights all lie along the route. The model only steers; speed
+//! collision. The model is never told the route. With `route = "free"`
+//! (the default) any legal exit is accepted: the route continues from the
+//! street the car took ([`Simulator::reroute`]), as a CARLA car without a
+//! command drives, and the exits that differ from the expert's pre-drawn
+//! ones are counted. With `route = "expert"` a car that leaves a junction by
+//! another legal exit counts a **wrong exit** (not a crash) and the drive
+//! ends there. An illegal exit (back the way it came, over a closed side)
+//! fails in both. The model only steers; speed
 //! and braking (for road users and red lights) are the simulator's
 //! longitudinal controller, as in the paper.
 
-use fusion_sim::town::RouteJunction;
+use fusion_sim::town::{RerouteLength, Route, RouteJunction};
 use fusion_sim::track::{Track, Turn};
 use fusion_sim::traffic::UserKind;
 use fusion_sim::{Frame, SimConfig, Simulator, Weather};
@@ -23,26 +27,40 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::EpisodeScenario;
 
-pub use crate::config::eval::DriveConfig;
+pub use crate::config::eval::{DriveConfig, RouteMode};
 
 /// One closed-loop drive.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DriveResult {
     pub turn: Option<Turn>,
+    /// Which exits the drive accepted (`closed_loop.drive.route`).
+    #[serde(default = "route_of_old_reports")]
+    pub route: RouteMode,
     /// To the goal, in lane, never on a curb, no collision.
     pub success: bool,
     /// Reached the goal (in lane or not).
     pub completed: bool,
-    /// Left a junction by a legal exit other than the route's (the drive
-    /// ended there; not counted as a lane departure or a crash).
+    /// `route = "expert"`: left a junction by a legal exit other than the
+    /// route's (the drive ended there; not counted as a lane departure or a
+    /// crash). Never set with `route = "free"`.
     #[serde(default)]
     pub wrong_exit: bool,
     /// Junctions of the route the drive had to go through, and those it
-    /// left by the route's exit.
+    /// left by an exit the mode accepts (expert: the route's; free: any
+    /// legal one).
     #[serde(default)]
     pub junctions: u32,
     #[serde(default)]
     pub junctions_passed: u32,
+    /// Junctions left by a legal exit other than the one the expert drew
+    /// for the route (at most 1 with `route = "expert"`, where it ends the drive).
+    #[serde(default)]
+    pub off_plan_exits: u32,
+    /// The drive succeeded and took every exit the expert drew: what
+    /// `route = "expert"` counts as a success (the same drive up to its
+    /// first other exit, where that mode stops).
+    #[serde(default)]
+    pub success_on_plan: bool,
     /// Number of times the car's centre left its lane (entries into departure).
     pub lane_departures: u32,
     /// Number of times a side of the car went over a curb.
@@ -62,6 +80,10 @@ pub struct DriveResult {
     /// Car centre per step, world metres.
     #[serde(skip)]
     pub trajectory: Vec<[f64; 2]>,
+    /// The route as driven, when the car left a junction by another legal
+    /// exit with `route = "free"` (for the trajectory plots).
+    #[serde(skip)]
+    pub route_taken: Option<Route>,
 }
 
 /// The side of an axis-aligned junction square (half size `half`, in the
@@ -86,8 +108,9 @@ const SIDES: [[f64; 2]; 4] = [[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]];
 enum Leaving {
     /// By the route's exit.
     Route,
-    /// By a street the route did not take (not back the way it came).
-    WrongExit,
+    /// By a street the route did not take (not back the way it came),
+    /// heading this way (in [`SIDES`] order).
+    WrongExit(usize),
     /// Back out of its entry or over a closed side (onto the curb).
     Elsewhere,
 }
@@ -107,6 +130,9 @@ struct JunctionWatch {
     /// A corner of the car was off the town's carriageway while inside: a
     /// curb contact whichever way it leaves.
     touched_curb: bool,
+    /// The car's centre at each step while inside (to measure its lane
+    /// against the street it took, when the route changes there).
+    inside_path: Vec<[f64; 2]>,
 }
 
 /// How far before a junction's mouth its zone starts, metres: where CARLA's
@@ -126,6 +152,25 @@ impl JunctionWatch {
         // A point on the route just outside the square, at arc length s.
         let (p, _) = track.point_at(s, 0.0);
         side_outside(j.centre, self.half - 0.5, p)
+    }
+
+    /// Lane departures (entries into departure) of the car centre along
+    /// `path` against `track`'s right lane, from arc length `hint_s` on.
+    fn departures_along(track: &Track, path: &[[f64; 2]], hint_s: f64) -> u32 {
+        let tc = &track.config;
+        let (mut s, mut was_out, mut n) = (hint_s, false, 0);
+        for &p in path {
+            let out = match track.locate(p, Some(s), 30.0) {
+                Some(l) => {
+                    s = l.s;
+                    (l.d - tc.right_lane_offset()).abs() > tc.lane_width / 2.0
+                }
+                None => true,
+            };
+            n += (out && !was_out) as u32;
+            was_out = out;
+        }
+        n
     }
 
     /// How the car at `p` leaves junction `j`, given the town's streets.
@@ -148,7 +193,7 @@ impl JunctionWatch {
             town.on_road(probe)
         });
         if Some(side) != entry && street_there {
-            Leaving::WrongExit
+            Leaving::WrongExit(side)
         } else {
             Leaving::Elsewhere
         }
@@ -204,11 +249,14 @@ pub fn drive(
     };
     let mut result = DriveResult {
         turn: scenario.turn,
+        route: cfg.route,
         success: false,
         completed: false,
         wrong_exit: false,
         junctions: ahead.len() as u32,
         junctions_passed: 0,
+        off_plan_exits: 0,
+        success_on_plan: false,
         lane_departures: 0,
         curb_contacts: 0,
         vehicle_collisions: 0,
@@ -218,6 +266,7 @@ pub fn drive(
         max_abs_lateral_m: 0.0,
         steps: 0,
         trajectory: Vec::new(),
+        route_taken: None,
     };
     let mut watch = JunctionWatch {
         junctions: ahead,
@@ -227,14 +276,16 @@ pub fn drive(
         held_departures: 0,
         held_curbs: 0,
         touched_curb: false,
+        inside_path: Vec::new(),
     };
+    let mut goal_s = goal_s;
     let (mut was_departed, mut was_on_curb) = (false, false);
     let mut was_touching = None;
     let mut lateral_sum = 0.0;
     for _ in 0..cfg.max_steps {
         let steer = policy(sim.observe());
         let report = sim.step(if steer.is_finite() { steer } else { 0.0 });
-        let lane = report.lane;
+        let mut lane = report.lane;
         let p = [sim.car().x, sim.car().y];
         result.steps += 1;
         result.trajectory.push(p);
@@ -257,22 +308,44 @@ pub fn drive(
         if lane.curb_contact && !was_on_curb {
             *curbs += 1;
         }
-        if watch.inside && !on_town_road(&sim) {
-            watch.touched_curb = true;
+        if watch.inside {
+            watch.touched_curb |= !on_town_road(&sim);
+            watch.inside_path.push(p);
         }
         (was_departed, was_on_curb) = (lane.lane_departure, lane.curb_contact);
-        if let Some(how) = leaving {
-            if how == Leaving::WrongExit {
-                result.wrong_exit = true;
-                result.curb_contacts += watch.touched_curb as u32;
-            } else {
-                result.lane_departures += watch.held_departures;
-                result.curb_contacts += watch.held_curbs;
-                result.junctions_passed += (how == Leaving::Route) as u32;
+        if let (Some(how), Some(j)) = (leaving, junction) {
+            match how {
+                Leaving::WrongExit(side) => {
+                    result.off_plan_exits += 1;
+                    // The route's lane is not the road the car took: only
+                    // the town's curbs count inside the junction.
+                    result.curb_contacts += watch.touched_curb as u32;
+                    let rerouted = cfg.route == RouteMode::Free
+                        && take_the_exit(&mut sim, &mut watch, &j, side, cfg, &mut goal_s);
+                    if rerouted {
+                        // From here on the lane is the street taken's.
+                        lane = sim.lane_status();
+                        (was_departed, was_on_curb) = (lane.lane_departure, lane.curb_contact);
+                        result.junctions_passed += 1;
+                        result.lane_departures += watch.held_departures;
+                        result.route_taken = Some(Route {
+                            track: sim.track().clone(),
+                            junctions: sim.world().junctions.clone(),
+                        });
+                    } else {
+                        result.wrong_exit = true;
+                    }
+                }
+                _ => {
+                    result.lane_departures += watch.held_departures;
+                    result.curb_contacts += watch.held_curbs;
+                    result.junctions_passed += (how == Leaving::Route) as u32;
+                }
             }
             watch.inside = false;
             watch.next += 1;
             (watch.held_departures, watch.held_curbs, watch.touched_curb) = (0, 0, false);
+            watch.inside_path.clear();
         }
         if report.collision.is_some() && report.collision != was_touching {
             match report.collision {
@@ -313,15 +386,89 @@ pub fn drive(
         && result.lane_departures == 0
         && result.curb_contacts == 0
         && result.vehicle_collisions + result.pedestrian_collisions == 0;
+    result.success_on_plan = result.success && result.off_plan_exits == 0;
     result
+}
+
+/// `route = "free"`: the car left junction `j` heading `side`, a legal exit
+/// other than the route's. Continues the route from that street
+/// ([`Simulator::reroute`]) through the junctions the drive still has to
+/// pass, moves the goal past the last of them and re-measures the lane
+/// departures inside the junction against the street taken (into
+/// `watch.held_departures`). False when the simulator cannot re-route.
+fn take_the_exit(
+    sim: &mut Simulator,
+    watch: &mut JunctionWatch,
+    j: &RouteJunction,
+    side: usize,
+    cfg: &DriveConfig,
+    goal_s: &mut f64,
+) -> bool {
+    let Some(index) = sim
+        .world()
+        .junctions
+        .iter()
+        .position(|x| x.s_entry == j.s_entry)
+    else {
+        return false;
+    };
+    let remaining = watch.junctions.len() - watch.next - 1;
+    if !sim.reroute(index, side, reroute_length(cfg, remaining)) {
+        return false;
+    }
+    // This junction, then the new route's next `remaining`; the caller's
+    // `next += 1` moves onto the first of those.
+    let world = sim.world();
+    watch.junctions = world.junctions[index..]
+        .iter()
+        .take(remaining + 1)
+        .copied()
+        .collect();
+    watch.next = 0;
+    let last_exit = watch.junctions.last().map_or(j.s_exit, |x| x.s_exit);
+    *goal_s = (last_exit + cfg.exit_margin_m).min(sim.track().length() - 1.0);
+    watch.held_departures =
+        JunctionWatch::departures_along(sim.track(), &watch.inside_path, j.s_entry);
+    true
+}
+
+/// How far a re-routed drive's new route must go: through the
+/// `junctions_after` junctions it still has to pass, and past the goal.
+fn reroute_length(cfg: &DriveConfig, junctions_after: usize) -> RerouteLength {
+    RerouteLength {
+        min_length: 0.0,
+        junctions_after,
+        tail_m: cfg.exit_margin_m + ROUTE_TAIL_M,
+    }
+}
+
+/// Road a re-routed drive keeps past the exit margin of its last junction,
+/// metres: the simulator reports the end of the road 20 m before it
+/// (`StepReport::end_of_road`), plus 5 m to spare (a design choice).
+const ROUTE_TAIL_M: f64 = 25.0;
+
+/// Reports written before `closed_loop.drive.route` existed drove the
+/// expert's route.
+fn route_of_old_reports() -> RouteMode {
+    RouteMode::Expert
 }
 
 /// Summary over many drives.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DriveSummary {
+    /// Which exits the drives accepted (that of the first drive).
+    #[serde(default = "route_of_old_reports")]
+    pub route: RouteMode,
     pub drives: usize,
     pub successes: usize,
     pub success_rate: f64,
+    /// Successes that also took every exit the expert drew (equal to
+    /// `successes` with `route = "expert"`).
+    #[serde(default)]
+    pub successes_on_plan: usize,
+    /// Junctions left by a legal exit other than the expert's.
+    #[serde(default)]
+    pub off_plan_exits: u32,
     /// Drives that got through the turn at all (possibly out of lane or over a curb).
     pub completions: usize,
     /// Drives that ended at a wrong (legal) exit.
@@ -347,8 +494,11 @@ pub fn summarise(results: &[DriveResult]) -> DriveSummary {
     let n = results.len();
     let successes = results.iter().filter(|r| r.success).count();
     DriveSummary {
+        route: results.first().map_or(RouteMode::default(), |r| r.route),
         drives: n,
         successes,
+        successes_on_plan: results.iter().filter(|r| r.success_on_plan).count(),
+        off_plan_exits: results.iter().map(|r| r.off_plan_exits).sum(),
         success_rate: if n == 0 {
             0.0
         } else {
@@ -497,7 +647,7 @@ mod tests {
         }
     }
 
-    /// A policy that follows the route but leaves its first junction by
+    /// With `route = "expert"`, a policy that follows the route but leaves its first junction by
     /// another street: a wrong exit, which ends the drive and is neither a
     /// lane departure nor a curb contact nor a success.
     #[test]
@@ -526,6 +676,7 @@ mod tests {
                 held_departures: 0,
                 held_curbs: 0,
                 touched_curb: false,
+                inside_path: Vec::new(),
             };
             let entry = watch.side_of(sim.track(), &j, j.s_entry - 1.0);
             let exit = watch.side_of(sim.track(), &j, j.s_exit + 1.0);
@@ -553,6 +704,7 @@ mod tests {
                 &scenario,
                 &DriveConfig {
                     max_steps: 600,
+                    route: RouteMode::Expert,
                     ..DriveConfig::default()
                 },
                 |_| {
@@ -583,6 +735,202 @@ mod tests {
             }
         }
         panic!("only {checked} junctions with a street the route does not take");
+    }
+
+    /// The first junction at least 40 m into `town_drive(seed)`, with its
+    /// index, the drive's junctions after it, and the side (in `SIDES`
+    /// order) straight on, when that is a legal exit the route does not
+    /// take (the route turns there).
+    fn junction_with_another_exit(
+        cfg: &SimConfig,
+        sim: &Simulator,
+        drive_cfg: &DriveConfig,
+    ) -> Option<(usize, RouteJunction, usize, usize)> {
+        let half = cfg.town.junction_half_size(&cfg.track);
+        let start_s = 20.0;
+        let ahead: Vec<usize> = (0..sim.world().junctions.len())
+            .filter(|&i| sim.world().junctions[i].s_entry >= start_s)
+            .take(drive_cfg.junctions as usize)
+            .collect();
+        let index = *ahead.first()?;
+        let j = sim.world().junctions[index];
+        if j.s_entry < 40.0 {
+            return None;
+        }
+        let watch = JunctionWatch {
+            junctions: vec![j],
+            half,
+            next: 0,
+            inside: false,
+            held_departures: 0,
+            held_curbs: 0,
+            touched_curb: false,
+            inside_path: Vec::new(),
+        };
+        let entry = watch.side_of(sim.track(), &j, j.s_entry - 1.0);
+        let exit = watch.side_of(sim.track(), &j, j.s_exit + 1.0);
+        let town = sim.world().town.as_ref()?;
+        let side = (entry? + 2) % 4;
+        let d = SIDES[side];
+        let open = town.on_road([
+            j.centre[0] + d[0] * (half + 8.0),
+            j.centre[1] + d[1] * (half + 8.0),
+        ]);
+        (open && Some(side) != exit).then_some((index, j, side, ahead.len() - 1))
+    }
+
+    /// A car that goes straight on where the route turns (a legal exit the
+    /// expert did not draw), holding its lane, then follows the street it
+    /// took, succeeds with `route = "free"`, where the route continues from
+    /// that street, and is a wrong exit with `route = "expert"`; both count
+    /// the exit as off the expert's plan.
+    #[test]
+    fn another_legal_exit_succeeds_in_free_mode_and_is_a_wrong_exit_in_expert_mode() {
+        let cfg = town(fusion_sim::traffic::TrafficConfig::default());
+        let zone = cfg.town.junction_half_size(&cfg.track) + ZONE_MARGIN_M;
+        let mut checked = 0;
+        for seed in 0..60u64 {
+            let scenario = town_drive(seed);
+            let free = DriveConfig {
+                max_steps: 1500,
+                route: RouteMode::Free,
+                ..DriveConfig::default()
+            };
+            let probe = Simulator::new(cfg.clone(), Weather::ClearNoon, scenario.start);
+            let Some((index, j, side, after)) = junction_with_another_exit(&cfg, &probe, &free)
+            else {
+                continue;
+            };
+            let d = SIDES[side];
+            // The right lane's centre of the street straight on, 15 m out.
+            let target = [
+                j.centre[0] + d[0] * (zone + 10.0) - d[1] * 1.75,
+                j.centre[1] + d[1] * (zone + 10.0) + d[0] * 1.75,
+            ];
+            let mut results = Vec::new();
+            for route in [RouteMode::Free, RouteMode::Expert] {
+                let drive_cfg = DriveConfig {
+                    route,
+                    ..free.clone()
+                };
+                // A twin of the drive's simulator: the autopilot up to the
+                // junction, straight on through it, then (re-routed as the
+                // free drive is, at the same step) the autopilot again.
+                let mut twin = Simulator::new(cfg.clone(), Weather::ClearNoon, scenario.start);
+                let mut phase = 0;
+                let mut r = drive(&cfg, Weather::ClearNoon, &scenario, &drive_cfg, |_| {
+                    let car = *twin.car();
+                    let inside = side_outside(j.centre, zone, [car.x, car.y]).is_none();
+                    if phase == 0 && inside {
+                        phase = 1;
+                    }
+                    if phase == 1 && !inside {
+                        assert!(twin.reroute(index, side, reroute_length(&drive_cfg, after)));
+                        phase = 2;
+                    }
+                    let s = if phase == 1 {
+                        let want = (target[1] - car.y).atan2(target[0] - car.x);
+                        let err = (want - car.yaw + std::f64::consts::PI)
+                            .rem_euclid(std::f64::consts::TAU)
+                            - std::f64::consts::PI;
+                        (err.to_degrees() / cfg.vehicle.max_steer_deg).clamp(-1.0, 1.0)
+                    } else {
+                        twin.expert_steer()
+                    };
+                    twin.step(s);
+                    s
+                });
+                r.trajectory.clear();
+                results.push(r);
+            }
+            let (free_r, expert_r) = (&results[0], &results[1]);
+            assert!(free_r.success, "seed {seed}: {free_r:?}");
+            assert!(
+                !free_r.wrong_exit && !free_r.success_on_plan,
+                "seed {seed}: {free_r:?}"
+            );
+            assert_eq!(free_r.off_plan_exits, 1, "seed {seed}: {free_r:?}");
+            assert_eq!(
+                free_r.junctions_passed, free_r.junctions,
+                "seed {seed}: {free_r:?}"
+            );
+            assert!(free_r.route_taken.is_some());
+            assert!(
+                expert_r.wrong_exit && !expert_r.success,
+                "seed {seed}: {expert_r:?}"
+            );
+            assert_eq!(expert_r.off_plan_exits, 1, "seed {seed}: {expert_r:?}");
+            assert_eq!(expert_r.junctions_passed, 0, "seed {seed}: {expert_r:?}");
+            let summary = summarise(&results[..1]);
+            assert_eq!((summary.successes, summary.successes_on_plan), (1, 0));
+            assert_eq!(summary.route, RouteMode::Free);
+            checked += 1;
+            if checked == 3 {
+                return;
+            }
+        }
+        panic!("only {checked} junctions where the route turns and straight on is open");
+    }
+
+    /// Driving straight on into a junction's closed side (over the curb,
+    /// off the road) is no legal exit: it fails in both modes, with no
+    /// re-route and no off-plan exit.
+    #[test]
+    fn an_illegal_exit_fails_in_both_modes() {
+        let cfg = town(fusion_sim::traffic::TrafficConfig::default());
+        let half = cfg.town.junction_half_size(&cfg.track);
+        let mut checked = 0;
+        for seed in 0..60u64 {
+            let scenario = town_drive(seed);
+            let probe = Simulator::new(cfg.clone(), Weather::ClearNoon, scenario.start);
+            let Some(j) = probe
+                .world()
+                .junctions
+                .iter()
+                .find(|j| j.s_entry >= 40.0)
+                .copied()
+            else {
+                continue;
+            };
+            // The side straight ahead must be closed (a T-junction's stem).
+            let (_, yaw) = probe.track().pose_at(j.s_entry);
+            let ahead = [
+                j.centre[0] + yaw.cos() * (half + 8.0),
+                j.centre[1] + yaw.sin() * (half + 8.0),
+            ];
+            let town = probe.world().town.clone().expect("a town");
+            if town.on_road(ahead) {
+                continue;
+            }
+            for route in [RouteMode::Free, RouteMode::Expert] {
+                let drive_cfg = DriveConfig {
+                    max_steps: 600,
+                    route,
+                    ..DriveConfig::default()
+                };
+                let mut twin = Simulator::new(cfg.clone(), Weather::ClearNoon, scenario.start);
+                let mut r = drive(&cfg, Weather::ClearNoon, &scenario, &drive_cfg, |_| {
+                    let car = *twin.car();
+                    let near = (car.x - j.centre[0]).hypot(car.y - j.centre[1]) < half + 4.0;
+                    let s = if near { 0.0 } else { twin.expert_steer() };
+                    twin.step(s);
+                    s
+                });
+                r.trajectory.clear();
+                assert!(!r.success && !r.completed, "seed {seed} {route:?}: {r:?}");
+                assert!(
+                    !r.wrong_exit && r.route_taken.is_none(),
+                    "seed {seed} {route:?}: {r:?}"
+                );
+                assert_eq!(r.off_plan_exits, 0, "seed {seed} {route:?}: {r:?}");
+                assert!(r.curb_contacts > 0, "seed {seed} {route:?}: {r:?}");
+            }
+            checked += 1;
+            if checked == 2 {
+                return;
+            }
+        }
+        panic!("only {checked} junctions with a closed side straight ahead");
     }
 
     /// A car that circles inside a junction until its steps run out took no

@@ -81,7 +81,9 @@ pub fn trajectory_figure(
         .enumerate()
         .filter_map(|(e, r)| {
             let sc = set.dataset.info().episodes[e].scenario.as_ref()?;
-            let (town, route) = town_of(sim, sc.start.world_seed, sc.start.track_length_m);
+            let (town, recorded) = town_of(sim, sc.start.world_seed, sc.start.track_length_m);
+            // The route as driven: the recorded one, or where the car took another exit.
+            let route = r.route_taken.clone().unwrap_or(recorded);
             let start = sc.start.start_s;
             // The drive's goal: past its turn and the junctions it had to go through.
             let last_junction = route
@@ -119,12 +121,23 @@ pub fn trajectory_figure(
                     Some(Turn::Right) => "right",
                     None => "",
                 },
-                if r.success {
-                    "ok".to_string()
-                } else if r.wrong_exit {
-                    format!("WRONG EXIT ({}/{})", r.junctions_passed, r.junctions)
-                } else {
-                    format!("FAIL ({}/{})", r.junctions_passed, r.junctions)
+                {
+                    // Exits other than the expert's, accepted with `route = "free"`.
+                    let other = match r.off_plan_exits {
+                        0 => String::new(),
+                        n => format!(", {n} other exit{}", if n == 1 { "" } else { "s" }),
+                    };
+                    let verdict = if r.success {
+                        "ok"
+                    } else if r.wrong_exit {
+                        "WRONG EXIT"
+                    } else {
+                        "FAIL"
+                    };
+                    match r.junctions {
+                        0 => verdict.to_string(),
+                        n => format!("{verdict} ({}/{n}{other})", r.junctions_passed),
+                    }
                 }
             ),
             track: &route.track,

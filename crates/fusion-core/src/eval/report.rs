@@ -277,27 +277,31 @@ impl Report {
         if self.closed_loop.is_empty() {
             let _ = writeln!(w, "Not run (see notes).\n");
         } else {
-            let _ = writeln!(w, "Success: through the turn (in a town: through the route's junctions) without leaving the lane, touching a curb or colliding; through: got there at all. Junctions: left by the route's exit / to go through; wrong exits: drives that left a junction by another legal exit (the model is never told the route; such a drive ends there, docs/evaluation.md). Collisions: with vehicles / pedestrians; red: stop lines crossed on red.\n");
-            let _ = writeln!(w, "| video | model | weather | sensors | success | through | junctions | wrong exits | lane departures | curb contacts | collisions | red | mean abs lateral error (m) | paper |");
+            let route = self.closed_loop[0].summary.route;
+            let _ = writeln!(w, "Route: `{}` (`closed_loop.drive.route`). Success: through the turn (in a town: through the junctions the drive must pass) without leaving the lane, touching a curb or colliding; on plan: successes that also took every exit the expert drew for the route (what `route = \"expert\"` counts); through: got there at all. Junctions: left by an accepted exit / to go through (expert: only the route's; free: any legal exit, the route continuing from the street taken); other exits: junctions left by a legal exit other than the expert's (the model is never told the route); wrong exits: with `route = \"expert\"`, drives that ended at such an exit (docs/evaluation.md). Collisions: with vehicles / pedestrians; red: stop lines crossed on red.\n", route.name());
+            let _ = writeln!(w, "| video | model | weather | sensors | success | on plan | through | junctions | other exits | wrong exits | lane departures | curb contacts | collisions | red | mean abs lateral error (m) | paper |");
             let _ = writeln!(
                 w,
-                "|---:|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"
+                "|---:|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|"
             );
             for c in &self.closed_loop {
                 let s = &c.summary;
                 let _ = writeln!(
                     w,
-                    "| {} | {} | {} | {} | {}/{} | {}/{} | {}/{} | {} | {} | {} | {} / {} | {} | {:.2} | {} |",
+                    "| {} | {} | {} | {} | {}/{} | {}/{} | {}/{} | {}/{} | {} | {} | {} | {} | {} / {} | {} | {:.2} | {} |",
                     c.video,
                     c.model,
                     c.weather,
                     c.sensors,
                     s.successes,
                     s.drives,
+                    s.successes_on_plan,
+                    s.drives,
                     s.completions,
                     s.drives,
                     s.junctions_passed,
                     s.junctions,
+                    s.off_plan_exits,
                     s.wrong_exits,
                     s.lane_departures,
                     s.curb_contacts,
