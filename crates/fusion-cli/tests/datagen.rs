@@ -297,8 +297,8 @@ fn bad_configs_fail_with_one_line_naming_file_and_field() {
         ("zero.toml", TINY.replace("episodes = 2\nframes_per_episode = 8", "episodes = 0\nframes_per_episode = 8"), "train.episodes"),
         ("negative.toml", TINY.replace("frames_per_episode = 70", "frames_per_episode = -70"), "test.frames_per_episode"),
         ("no-junctions.toml", TINY.replace("[test]", "[test]\nroute_junctions = 0"), "test.route_junctions"),
-        ("unknown-world.toml", format!("{TINY}[sim]\nworld = \"Town07\"\n"), "Town07"),
-        ("unknown-expert.toml", format!("{TINY}[sim.expert]\nkind = \"human\"\n"), "human"),
+        ("unknown-world.toml", format!("{TINY}[sim]\nworld = \"Town07\"\n"), "\"sim.world\": unknown variant `Town07`"),
+        ("unknown-expert.toml", format!("{TINY}[sim.expert]\nkind = \"human\"\n"), "\"sim.expert.kind\": unknown variant `human`"),
         (
             "dense-traffic.toml",
             format!("{TINY}[sim.traffic]\npedestrians_per_km = 9000.0\n"),
@@ -322,6 +322,49 @@ fn bad_configs_fail_with_one_line_naming_file_and_field() {
         assert!(err.contains(field), "{name}: {err}");
         assert!(!out.exists(), "{name}: wrote output");
     }
+}
+
+/// `datagen --bench` (issue 12's speed check: before and after a change in
+/// one run) measures simulate + render and the full write on the config's
+/// world and writes nothing: positive rates in its JSON line, no output
+/// folder, its scratch folder removed.
+#[test]
+fn bench_reports_the_rates_and_leaves_nothing_behind() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("never");
+    let cfg = write_config(tmp.path(), "bench.toml", &tiny_town().0, &out);
+    let child = Command::new(env!("CARGO_BIN_EXE_datagen"))
+        .args([
+            "--config",
+            cfg.to_str().unwrap(),
+            "--bench",
+            "--bench-frames",
+            "16",
+        ])
+        .current_dir(workspace_root())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let scratch = std::env::temp_dir().join(format!("datagen-bench-{}", child.id()));
+    let run = child.wait_with_output().unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let stdout = String::from_utf8(run.stdout).unwrap();
+    let report: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    assert_eq!(report["frames"], 16, "{stdout}");
+    for key in [
+        "render_fps_one_thread",
+        "render_fps_all_threads",
+        "write_fps",
+    ] {
+        assert!(report[key].as_f64().unwrap() > 0.0, "{key}: {stdout}");
+    }
+    assert!(!out.exists(), "the bench wrote the config's output");
+    assert!(!scratch.exists(), "{} left behind", scratch.display());
 }
 
 #[test]
