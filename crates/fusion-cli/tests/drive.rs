@@ -393,7 +393,11 @@ fn the_simulators_closed_loop_drives_through_the_server() {
     let (served, want) = (served.as_object().unwrap(), &case["summary"]);
     for (key, value) in served {
         match value.as_u64() {
+            // Counts, and the route mode (a string).
             Some(_) => assert_eq!(value, &want[key], "{key}: {served:?} vs {case}"),
+            None if !value.is_f64() => {
+                assert_eq!(value, &want[key], "{key}: {served:?} vs {case}")
+            }
             None => {
                 let (a, b) = (value.as_f64().unwrap(), want[key].as_f64().unwrap());
                 assert!(

@@ -213,23 +213,29 @@ impl Simulator {
         };
         self.s = sc.start_s;
         self.steps = 0;
-        self.autopilot = Autopilot::new(&self.world, self.s);
-        self.autopilot.update(&self.world, &self.car, self.s);
         // Road users depend on the start, so that none is spawned on the car.
         let mut rng = Rng::derive(sc.world_seed ^ TRAFFIC_STREAM, sc.start_s.to_bits());
-        self.traffic = Traffic::spawn(
-            &self.world,
-            &self.cfg.traffic,
-            self.s,
-            self.footprint(),
-            &mut rng,
-        );
+        self.plan_along_route(&mut rng);
         self.lights = if self.cfg.traffic.traffic_lights {
             TrafficLights::place(&self.world, &mut rng)
         } else {
             TrafficLights::default()
         };
         self.redraw_dynamic();
+    }
+
+    /// The autopilot's plan from the car's arc length on, and road users
+    /// spawned along the route ahead of the car (clear of it).
+    fn plan_along_route(&mut self, rng: &mut Rng) {
+        self.autopilot = Autopilot::new(&self.world, self.s);
+        self.autopilot.update(&self.world, &self.car, self.s);
+        self.traffic = Traffic::spawn(
+            &self.world,
+            &self.cfg.traffic,
+            self.s,
+            self.footprint(),
+            rng,
+        );
     }
 
     /// Seconds since the drive started.
@@ -312,15 +318,7 @@ impl Simulator {
         if lane.lateral_offset_m.is_finite() {
             self.s = lane.s;
         }
-        self.autopilot = Autopilot::new(&self.world, self.s);
-        self.autopilot.update(&self.world, &self.car, self.s);
-        self.traffic = Traffic::spawn(
-            &self.world,
-            &self.cfg.traffic,
-            self.s,
-            self.footprint(),
-            &mut rng,
-        );
+        self.plan_along_route(&mut rng);
         if self.cfg.traffic.traffic_lights {
             let fresh = TrafficLights::place(&self.world, &mut rng);
             let kept = self.lights.lights.iter().take(index + 1).copied();
