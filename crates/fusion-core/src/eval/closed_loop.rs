@@ -142,6 +142,20 @@ struct JunctionWatch {
 const ZONE_MARGIN_M: f64 = 5.0;
 
 impl JunctionWatch {
+    /// A watch over `junctions` (squares of half size `half`), before the first.
+    fn new(junctions: Vec<RouteJunction>, half: f64) -> JunctionWatch {
+        JunctionWatch {
+            junctions,
+            half,
+            next: 0,
+            inside: false,
+            held_departures: 0,
+            held_curbs: 0,
+            touched_curb: false,
+            inside_path: Vec::new(),
+        }
+    }
+
     /// Half size of the square around a junction within which the car is
     /// taking one of its exits.
     fn zone(&self) -> f64 {
@@ -268,16 +282,7 @@ pub fn drive(
         trajectory: Vec::new(),
         route_taken: None,
     };
-    let mut watch = JunctionWatch {
-        junctions: ahead,
-        half: sim_cfg.town.junction_half_size(&sim_cfg.track),
-        next: 0,
-        inside: false,
-        held_departures: 0,
-        held_curbs: 0,
-        touched_curb: false,
-        inside_path: Vec::new(),
-    };
+    let mut watch = JunctionWatch::new(ahead, sim_cfg.town.junction_half_size(&sim_cfg.track));
     let mut goal_s = goal_s;
     let (mut was_departed, mut was_on_curb) = (false, false);
     let mut was_touching = None;
@@ -632,6 +637,29 @@ mod tests {
         }
     }
 
+    /// The steer that points `car` at `target` (its heading error over the
+    /// maximum steer angle, clamped).
+    fn steer_at(cfg: &SimConfig, car: &fusion_sim::vehicle::VehicleState, target: [f64; 2]) -> f64 {
+        let want = (target[1] - car.y).atan2(target[0] - car.x);
+        let err = (want - car.yaw + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+            - std::f64::consts::PI;
+        (err.to_degrees() / cfg.vehicle.max_steer_deg).clamp(-1.0, 1.0)
+    }
+
+    /// Runs `check` on the town drives of seeds `0..seeds` until `wanted`
+    /// of them had a junction it could check (it returns false to skip a
+    /// seed); fails when fewer did.
+    fn check_seeds(wanted: usize, seeds: u64, what: &str, mut check: impl FnMut(u64) -> bool) {
+        let mut checked = 0;
+        for seed in 0..seeds {
+            checked += check(seed) as usize;
+            if checked == wanted {
+                return;
+            }
+        }
+        panic!("only {checked} {what}");
+    }
+
     /// A drive of 600 m of route in town `seed`, from 20 m in, with no turn to pass.
     fn town_drive(seed: u64) -> EpisodeScenario {
         EpisodeScenario {
@@ -654,87 +682,74 @@ mod tests {
     fn a_legal_exit_other_than_the_routes_is_a_wrong_exit() {
         let cfg = town(fusion_sim::traffic::TrafficConfig::default());
         let half = cfg.town.junction_half_size(&cfg.track);
-        let mut checked = 0;
-        for seed in 0..40u64 {
-            let scenario = town_drive(seed);
-            let mut sim = Simulator::new(cfg.clone(), Weather::ClearNoon, scenario.start);
-            let Some(j) = sim
-                .world()
-                .junctions
-                .iter()
-                .find(|j| j.s_entry > 40.0)
-                .copied()
-            else {
-                continue;
-            };
-            // A street of the junction that is neither the route's way in nor its way out.
-            let watch = JunctionWatch {
-                junctions: vec![j],
-                half,
-                next: 0,
-                inside: false,
-                held_departures: 0,
-                held_curbs: 0,
-                touched_curb: false,
-                inside_path: Vec::new(),
-            };
-            let entry = watch.side_of(sim.track(), &j, j.s_entry - 1.0);
-            let exit = watch.side_of(sim.track(), &j, j.s_exit + 1.0);
-            let town = sim.world().town.clone().expect("a town");
-            let Some(side) = (0..4).find(|&k| {
-                let d = SIDES[k];
-                Some(k) != entry
-                    && Some(k) != exit
-                    && town.on_road([
-                        j.centre[0] + d[0] * (half + 8.0),
-                        j.centre[1] + d[1] * (half + 8.0),
-                    ])
-            }) else {
-                continue;
-            };
-            // Aim for the right lane of that street, 15 m out, once near the junction.
-            let d = SIDES[side];
-            let target = [
-                j.centre[0] + d[0] * (half + 15.0) - d[1] * 1.75,
-                j.centre[1] + d[1] * (half + 15.0) + d[0] * 1.75,
-            ];
-            let mut r = drive(
-                &cfg,
-                Weather::ClearNoon,
-                &scenario,
-                &DriveConfig {
-                    max_steps: 600,
-                    route: RouteMode::Expert,
-                    ..DriveConfig::default()
-                },
-                |_| {
-                    let car = *sim.car();
-                    let near = (car.x - j.centre[0]).hypot(car.y - j.centre[1]) < half + 4.0;
-                    let s = if near {
-                        let want = (target[1] - car.y).atan2(target[0] - car.x);
-                        let err = (want - car.yaw + std::f64::consts::PI)
-                            .rem_euclid(std::f64::consts::TAU)
-                            - std::f64::consts::PI;
-                        (err.to_degrees() / cfg.vehicle.max_steer_deg).clamp(-1.0, 1.0)
-                    } else {
-                        sim.expert_steer()
-                    };
-                    sim.step(s);
-                    s
-                },
-            );
-            r.trajectory.clear();
-            assert!(r.wrong_exit, "seed {seed}: {r:?}");
-            assert!(!r.completed && !r.success, "seed {seed}: {r:?}");
-            assert_eq!(r.junctions_passed, 0, "seed {seed}: {r:?}");
-            assert_eq!(r.lane_departures, 0, "seed {seed}: {r:?}");
-            assert_eq!(summarise(&[r.clone(), r]).wrong_exits, 2);
-            checked += 1;
-            if checked == 3 {
-                return;
-            }
-        }
-        panic!("only {checked} junctions with a street the route does not take");
+        check_seeds(
+            3,
+            40,
+            "junctions with a street the route does not take",
+            |seed| {
+                let scenario = town_drive(seed);
+                let mut sim = Simulator::new(cfg.clone(), Weather::ClearNoon, scenario.start);
+                let Some(j) = sim
+                    .world()
+                    .junctions
+                    .iter()
+                    .find(|j| j.s_entry > 40.0)
+                    .copied()
+                else {
+                    return false;
+                };
+                // A street of the junction that is neither the route's way in nor its way out.
+                let watch = JunctionWatch::new(vec![j], half);
+                let entry = watch.side_of(sim.track(), &j, j.s_entry - 1.0);
+                let exit = watch.side_of(sim.track(), &j, j.s_exit + 1.0);
+                let town = sim.world().town.clone().expect("a town");
+                let Some(side) = (0..4).find(|&k| {
+                    let d = SIDES[k];
+                    Some(k) != entry
+                        && Some(k) != exit
+                        && town.on_road([
+                            j.centre[0] + d[0] * (half + 8.0),
+                            j.centre[1] + d[1] * (half + 8.0),
+                        ])
+                }) else {
+                    return false;
+                };
+                // Aim for the right lane of that street, 15 m out, once near the junction.
+                let d = SIDES[side];
+                let target = [
+                    j.centre[0] + d[0] * (half + 15.0) - d[1] * 1.75,
+                    j.centre[1] + d[1] * (half + 15.0) + d[0] * 1.75,
+                ];
+                let mut r = drive(
+                    &cfg,
+                    Weather::ClearNoon,
+                    &scenario,
+                    &DriveConfig {
+                        max_steps: 600,
+                        route: RouteMode::Expert,
+                        ..DriveConfig::default()
+                    },
+                    |_| {
+                        let car = *sim.car();
+                        let near = (car.x - j.centre[0]).hypot(car.y - j.centre[1]) < half + 4.0;
+                        let s = if near {
+                            steer_at(&cfg, &car, target)
+                        } else {
+                            sim.expert_steer()
+                        };
+                        sim.step(s);
+                        s
+                    },
+                );
+                r.trajectory.clear();
+                assert!(r.wrong_exit, "seed {seed}: {r:?}");
+                assert!(!r.completed && !r.success, "seed {seed}: {r:?}");
+                assert_eq!(r.junctions_passed, 0, "seed {seed}: {r:?}");
+                assert_eq!(r.lane_departures, 0, "seed {seed}: {r:?}");
+                assert_eq!(summarise(&[r.clone(), r]).wrong_exits, 2);
+                true
+            },
+        );
     }
 
     /// The first junction at least 40 m into `town_drive(seed)`, with its
@@ -757,16 +772,7 @@ mod tests {
         if j.s_entry < 40.0 {
             return None;
         }
-        let watch = JunctionWatch {
-            junctions: vec![j],
-            half,
-            next: 0,
-            inside: false,
-            held_departures: 0,
-            held_curbs: 0,
-            touched_curb: false,
-            inside_path: Vec::new(),
-        };
+        let watch = JunctionWatch::new(vec![j], half);
         let entry = watch.side_of(sim.track(), &j, j.s_entry - 1.0);
         let exit = watch.side_of(sim.track(), &j, j.s_exit + 1.0);
         let town = sim.world().town.as_ref()?;
@@ -788,88 +794,84 @@ mod tests {
     fn another_legal_exit_succeeds_in_free_mode_and_is_a_wrong_exit_in_expert_mode() {
         let cfg = town(fusion_sim::traffic::TrafficConfig::default());
         let zone = cfg.town.junction_half_size(&cfg.track) + ZONE_MARGIN_M;
-        let mut checked = 0;
-        for seed in 0..60u64 {
-            let scenario = town_drive(seed);
-            let free = DriveConfig {
-                max_steps: 1500,
-                route: RouteMode::Free,
-                ..DriveConfig::default()
-            };
-            let probe = Simulator::new(cfg.clone(), Weather::ClearNoon, scenario.start);
-            let Some((index, j, side, after)) = junction_with_another_exit(&cfg, &probe, &free)
-            else {
-                continue;
-            };
-            let d = SIDES[side];
-            // The right lane's centre of the street straight on, 15 m out.
-            let target = [
-                j.centre[0] + d[0] * (zone + 10.0) - d[1] * 1.75,
-                j.centre[1] + d[1] * (zone + 10.0) + d[0] * 1.75,
-            ];
-            let mut results = Vec::new();
-            for route in [RouteMode::Free, RouteMode::Expert] {
-                let drive_cfg = DriveConfig {
-                    route,
-                    ..free.clone()
+        check_seeds(
+            3,
+            60,
+            "junctions where the route turns and straight on is open",
+            |seed| {
+                let scenario = town_drive(seed);
+                let free = DriveConfig {
+                    max_steps: 1500,
+                    route: RouteMode::Free,
+                    ..DriveConfig::default()
                 };
-                // A twin of the drive's simulator: the autopilot up to the
-                // junction, straight on through it, then (re-routed as the
-                // free drive is, at the same step) the autopilot again.
-                let mut twin = Simulator::new(cfg.clone(), Weather::ClearNoon, scenario.start);
-                let mut phase = 0;
-                let mut r = drive(&cfg, Weather::ClearNoon, &scenario, &drive_cfg, |_| {
-                    let car = *twin.car();
-                    let inside = side_outside(j.centre, zone, [car.x, car.y]).is_none();
-                    if phase == 0 && inside {
-                        phase = 1;
-                    }
-                    if phase == 1 && !inside {
-                        assert!(twin.reroute(index, side, reroute_length(&drive_cfg, after)));
-                        phase = 2;
-                    }
-                    let s = if phase == 1 {
-                        let want = (target[1] - car.y).atan2(target[0] - car.x);
-                        let err = (want - car.yaw + std::f64::consts::PI)
-                            .rem_euclid(std::f64::consts::TAU)
-                            - std::f64::consts::PI;
-                        (err.to_degrees() / cfg.vehicle.max_steer_deg).clamp(-1.0, 1.0)
-                    } else {
-                        twin.expert_steer()
+                let probe = Simulator::new(cfg.clone(), Weather::ClearNoon, scenario.start);
+                let Some((index, j, side, after)) = junction_with_another_exit(&cfg, &probe, &free)
+                else {
+                    return false;
+                };
+                let d = SIDES[side];
+                // The right lane's centre of the street straight on, 15 m out.
+                let target = [
+                    j.centre[0] + d[0] * (zone + 10.0) - d[1] * 1.75,
+                    j.centre[1] + d[1] * (zone + 10.0) + d[0] * 1.75,
+                ];
+                let mut results = Vec::new();
+                for route in [RouteMode::Free, RouteMode::Expert] {
+                    let drive_cfg = DriveConfig {
+                        route,
+                        ..free.clone()
                     };
-                    twin.step(s);
-                    s
-                });
-                r.trajectory.clear();
-                results.push(r);
-            }
-            let (free_r, expert_r) = (&results[0], &results[1]);
-            assert!(free_r.success, "seed {seed}: {free_r:?}");
-            assert!(
-                !free_r.wrong_exit && !free_r.success_on_plan,
-                "seed {seed}: {free_r:?}"
-            );
-            assert_eq!(free_r.off_plan_exits, 1, "seed {seed}: {free_r:?}");
-            assert_eq!(
-                free_r.junctions_passed, free_r.junctions,
-                "seed {seed}: {free_r:?}"
-            );
-            assert!(free_r.route_taken.is_some());
-            assert!(
-                expert_r.wrong_exit && !expert_r.success,
-                "seed {seed}: {expert_r:?}"
-            );
-            assert_eq!(expert_r.off_plan_exits, 1, "seed {seed}: {expert_r:?}");
-            assert_eq!(expert_r.junctions_passed, 0, "seed {seed}: {expert_r:?}");
-            let summary = summarise(&results[..1]);
-            assert_eq!((summary.successes, summary.successes_on_plan), (1, 0));
-            assert_eq!(summary.route, RouteMode::Free);
-            checked += 1;
-            if checked == 3 {
-                return;
-            }
-        }
-        panic!("only {checked} junctions where the route turns and straight on is open");
+                    // A twin of the drive's simulator: the autopilot up to the
+                    // junction, straight on through it, then (re-routed as the
+                    // free drive is, at the same step) the autopilot again.
+                    let mut twin = Simulator::new(cfg.clone(), Weather::ClearNoon, scenario.start);
+                    let mut phase = 0;
+                    let mut r = drive(&cfg, Weather::ClearNoon, &scenario, &drive_cfg, |_| {
+                        let car = *twin.car();
+                        let inside = side_outside(j.centre, zone, [car.x, car.y]).is_none();
+                        if phase == 0 && inside {
+                            phase = 1;
+                        }
+                        if phase == 1 && !inside {
+                            assert!(twin.reroute(index, side, reroute_length(&drive_cfg, after)));
+                            phase = 2;
+                        }
+                        let s = if phase == 1 {
+                            steer_at(&cfg, &car, target)
+                        } else {
+                            twin.expert_steer()
+                        };
+                        twin.step(s);
+                        s
+                    });
+                    r.trajectory.clear();
+                    results.push(r);
+                }
+                let (free_r, expert_r) = (&results[0], &results[1]);
+                assert!(free_r.success, "seed {seed}: {free_r:?}");
+                assert!(
+                    !free_r.wrong_exit && !free_r.success_on_plan,
+                    "seed {seed}: {free_r:?}"
+                );
+                assert_eq!(free_r.off_plan_exits, 1, "seed {seed}: {free_r:?}");
+                assert_eq!(
+                    free_r.junctions_passed, free_r.junctions,
+                    "seed {seed}: {free_r:?}"
+                );
+                assert!(free_r.route_taken.is_some());
+                assert!(
+                    expert_r.wrong_exit && !expert_r.success,
+                    "seed {seed}: {expert_r:?}"
+                );
+                assert_eq!(expert_r.off_plan_exits, 1, "seed {seed}: {expert_r:?}");
+                assert_eq!(expert_r.junctions_passed, 0, "seed {seed}: {expert_r:?}");
+                let summary = summarise(&results[..1]);
+                assert_eq!((summary.successes, summary.successes_on_plan), (1, 0));
+                assert_eq!(summary.route, RouteMode::Free);
+                true
+            },
+        );
     }
 
     /// Driving straight on into a junction's closed side (over the curb,
@@ -879,58 +881,58 @@ mod tests {
     fn an_illegal_exit_fails_in_both_modes() {
         let cfg = town(fusion_sim::traffic::TrafficConfig::default());
         let half = cfg.town.junction_half_size(&cfg.track);
-        let mut checked = 0;
-        for seed in 0..60u64 {
-            let scenario = town_drive(seed);
-            let probe = Simulator::new(cfg.clone(), Weather::ClearNoon, scenario.start);
-            let Some(j) = probe
-                .world()
-                .junctions
-                .iter()
-                .find(|j| j.s_entry >= 40.0)
-                .copied()
-            else {
-                continue;
-            };
-            // The side straight ahead must be closed (a T-junction's stem).
-            let (_, yaw) = probe.track().pose_at(j.s_entry);
-            let ahead = [
-                j.centre[0] + yaw.cos() * (half + 8.0),
-                j.centre[1] + yaw.sin() * (half + 8.0),
-            ];
-            let town = probe.world().town.clone().expect("a town");
-            if town.on_road(ahead) {
-                continue;
-            }
-            for route in [RouteMode::Free, RouteMode::Expert] {
-                let drive_cfg = DriveConfig {
-                    max_steps: 600,
-                    route,
-                    ..DriveConfig::default()
+        check_seeds(
+            2,
+            60,
+            "junctions with a closed side straight ahead",
+            |seed| {
+                let scenario = town_drive(seed);
+                let probe = Simulator::new(cfg.clone(), Weather::ClearNoon, scenario.start);
+                let Some(j) = probe
+                    .world()
+                    .junctions
+                    .iter()
+                    .find(|j| j.s_entry >= 40.0)
+                    .copied()
+                else {
+                    return false;
                 };
-                let mut twin = Simulator::new(cfg.clone(), Weather::ClearNoon, scenario.start);
-                let mut r = drive(&cfg, Weather::ClearNoon, &scenario, &drive_cfg, |_| {
-                    let car = *twin.car();
-                    let near = (car.x - j.centre[0]).hypot(car.y - j.centre[1]) < half + 4.0;
-                    let s = if near { 0.0 } else { twin.expert_steer() };
-                    twin.step(s);
-                    s
-                });
-                r.trajectory.clear();
-                assert!(!r.success && !r.completed, "seed {seed} {route:?}: {r:?}");
-                assert!(
-                    !r.wrong_exit && r.route_taken.is_none(),
-                    "seed {seed} {route:?}: {r:?}"
-                );
-                assert_eq!(r.off_plan_exits, 0, "seed {seed} {route:?}: {r:?}");
-                assert!(r.curb_contacts > 0, "seed {seed} {route:?}: {r:?}");
-            }
-            checked += 1;
-            if checked == 2 {
-                return;
-            }
-        }
-        panic!("only {checked} junctions with a closed side straight ahead");
+                // The side straight ahead must be closed (a T-junction's stem).
+                let (_, yaw) = probe.track().pose_at(j.s_entry);
+                let ahead = [
+                    j.centre[0] + yaw.cos() * (half + 8.0),
+                    j.centre[1] + yaw.sin() * (half + 8.0),
+                ];
+                let town = probe.world().town.clone().expect("a town");
+                if town.on_road(ahead) {
+                    return false;
+                }
+                for route in [RouteMode::Free, RouteMode::Expert] {
+                    let drive_cfg = DriveConfig {
+                        max_steps: 600,
+                        route,
+                        ..DriveConfig::default()
+                    };
+                    let mut twin = Simulator::new(cfg.clone(), Weather::ClearNoon, scenario.start);
+                    let mut r = drive(&cfg, Weather::ClearNoon, &scenario, &drive_cfg, |_| {
+                        let car = *twin.car();
+                        let near = (car.x - j.centre[0]).hypot(car.y - j.centre[1]) < half + 4.0;
+                        let s = if near { 0.0 } else { twin.expert_steer() };
+                        twin.step(s);
+                        s
+                    });
+                    r.trajectory.clear();
+                    assert!(!r.success && !r.completed, "seed {seed} {route:?}: {r:?}");
+                    assert!(
+                        !r.wrong_exit && r.route_taken.is_none(),
+                        "seed {seed} {route:?}: {r:?}"
+                    );
+                    assert_eq!(r.off_plan_exits, 0, "seed {seed} {route:?}: {r:?}");
+                    assert!(r.curb_contacts > 0, "seed {seed} {route:?}: {r:?}");
+                }
+                true
+            },
+        );
     }
 
     /// A car that circles inside a junction until its steps run out took no
