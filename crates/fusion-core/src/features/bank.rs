@@ -31,7 +31,7 @@ use super::cache::column_stats;
 use crate::data::Images;
 use crate::error::{Error, Result};
 use crate::models::fusion::InputStats;
-use crate::models::health::{depth_probes, mean_entropy, DEPTH_PROBES, RGB_PROBES};
+use crate::models::health::{depth_probes, DEPTH_PROBES, RGB_PROBES};
 use crate::models::{DepthNet, SegNet};
 use crate::train::corruption::{apply_depth, apply_rgb, DepthOp, RgbOp};
 
@@ -136,8 +136,9 @@ impl Producers<'_> {
             out.dim = e.dim(1)?;
             out.values.extend(e.flatten_all()?.to_vec1::<f32>()?);
             if self.probes {
-                out.probes
-                    .extend(mean_entropy(&self.seg.decode(&e)?.detach())?); // [B, C, H, W] -> [B]
+                // [B, C, H, W] -> [B]: models::health::mean_entropy's bits in one pass.
+                let logits = self.seg.decode(&e)?.detach();
+                out.probes.extend(crate::ops::entropy::mean_entropy(&logits)?);
             }
         }
         out.probe_dim = if self.probes { RGB_PROBES } else { 0 };

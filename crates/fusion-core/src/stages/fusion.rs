@@ -440,6 +440,112 @@ pub fn load_config(config_path: &Path, opts: &RunOptions) -> Result<FusionTrainC
     Ok(cfg)
 }
 
+/// The training dataset of `cfg`, decoded (or read from its decoded cache).
+fn open_data(cfg: &FusionTrainConfig, reporter: &crate::reporter::Reporter) -> Result<TrainingData> {
+    open_training_data(
+        STAGE,
+        &cfg.train_data,
+        &[cfg.seg.model.image_size, cfg.depth.model.image_size],
+        Wanted {
+            rgb: true,
+            labels: None,
+            depth_max_m: Some(cfg.depth.max_depth_m),
+        },
+        reporter,
+    )
+}
+
+/// A head's training rows: its corruption slots and the bank of the frozen
+/// producers' outputs, with where the bank came from and the seconds it took.
+struct Features {
+    slots: TrainingSlots,
+    bank: SensorBank,
+    source: store::BankSource,
+    seconds: f64,
+}
+
+/// The bank of `cfg` on `images` (stored, or built and stored: [`store`]);
+/// the store's notes go to `reporter`.
+fn features(
+    cfg: &FusionTrainConfig,
+    producers: &Producers,
+    ds: &crate::data::Dataset,
+    images: &crate::data::Images,
+    reporter: &crate::reporter::Reporter,
+) -> Result<Features> {
+    let t = Instant::now();
+    let slots = training_slots(&cfg.failure, images.side);
+    let mut notes = Vec::new();
+    let (bank, source) = store::build_stored(
+        &bank::Producers {
+            seg: &producers.seg,
+            depth: &producers.depth,
+            probes: cfg.head.mode == fusion::FusionMode::HealthConditional,
+            decoder: producers.decoder,
+            max_depth_m: cfg.depth.max_depth_m,
+            batch: cfg.extract_batch,
+        },
+        &store::BankInputs {
+            seg_sha256: &producers.seg_file.sha256,
+            depth_sha256: &producers.depth_file.sha256,
+        },
+        ds,
+        images,
+        &slots.rgb,
+        &slots.depth,
+        &CachePolicy::from_env()?,
+        &mut notes,
+    )?;
+    for note in notes {
+        reporter.line(format!("{STAGE:<6} note: {note}"));
+    }
+    Ok(Features {
+        slots,
+        bank,
+        source,
+        seconds: t.elapsed().as_secs_f64(),
+    })
+}
+
+/// `fusion-train --prepare`: the decoded cache and the stored bank of each
+/// config in `configs`, built with every thread of the pool, nothing
+/// trained. The pipeline runs it once before the heads fan out, so that no
+/// head builds a bank on its one thread while the others wait on its lock.
+/// Bank rows do not depend on the thread count (docs/performance.md,
+/// "Determinism"), so the heads train the same weights either way.
+pub fn prepare_features(configs: &[PathBuf], reporter: &crate::reporter::Reporter) -> Result<()> {
+    // The decoded images of the previous config, reused while the next one
+    // reads the same dataset the same way.
+    let mut open: Option<((PathBuf, [usize; 2], f32), TrainingData)> = None;
+    for path in configs {
+        let cfg = load_config(path, &RunOptions::default())?;
+        FailureInjector::new(cfg.failure.clone())
+            .map_err(|e| Error::field(path, None, "failure", e.to_string()))?;
+        let producers = load_producers(&cfg, path)?;
+        let key = (
+            cfg.train_data.clone(),
+            [cfg.seg.model.image_size, cfg.depth.model.image_size],
+            cfg.depth.max_depth_m,
+        );
+        let data = match open.take() {
+            Some((k, data)) if k == key => data,
+            _ => open_data(&cfg, reporter)?,
+        };
+        let f = features(&cfg, &producers, &data.dataset, &data.images, reporter)?;
+        let rows = f.bank.rgb.len() + f.bank.depth.len() - 2 * (data.images.n + 1);
+        reporter.line(format!(
+            "{STAGE:<6} {}: {} samples {}, features in {:.1} s ({rows} corrupted rows; {})",
+            path.display(),
+            data.images.n,
+            data.load.describe(),
+            f.seconds,
+            f.source.describe(),
+        ));
+        open = Some((key, data));
+    }
+    Ok(())
+}
+
 pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
     let cfg = load_config(config_path, opts)?;
     precheck(&cfg.run_dir, opts)?;
@@ -450,47 +556,16 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
         dataset: ds,
         images,
         load,
-    } = open_training_data(
-        STAGE,
-        &cfg.train_data,
-        &[cfg.seg.model.image_size, cfg.depth.model.image_size],
-        Wanted {
-            rgb: true,
-            labels: None,
-            depth_max_m: Some(cfg.depth.max_depth_m),
-        },
-        &opts.reporter,
-    )?;
+    } = open_data(&cfg, &opts.reporter)?;
     let dev = Device::Cpu;
-    let t1 = Instant::now();
     let seed = cfg.training.seed;
-    let slots = training_slots(&cfg.failure, images.side);
     let health = cfg.head.mode == fusion::FusionMode::HealthConditional;
-    let mut notes = Vec::new();
-    let (bank, bank_source) = store::build_stored(
-        &bank::Producers {
-            seg: &producers.seg,
-            depth: &producers.depth,
-            probes: health,
-            decoder: producers.decoder,
-            max_depth_m: cfg.depth.max_depth_m,
-            batch: cfg.extract_batch,
-        },
-        &store::BankInputs {
-            seg_sha256: &producers.seg_file.sha256,
-            depth_sha256: &producers.depth_file.sha256,
-        },
-        &ds,
-        &images,
-        &slots.rgb,
-        &slots.depth,
-        &CachePolicy::from_env()?,
-        &mut notes,
-    )?;
-    for note in notes {
-        opts.reporter.line(format!("{STAGE:<6} note: {note}"));
-    }
-    let extract_s = t1.elapsed().as_secs_f64();
+    let Features {
+        slots,
+        bank,
+        source: bank_source,
+        seconds: extract_s,
+    } = features(&cfg, &producers, &ds, &images, &opts.reporter)?;
     let split = split_for_training(&ds, &images, &cfg.training)?;
     if split.train.len() < 2 {
         return Err(Error::invalid(
