@@ -5,8 +5,9 @@
 # ci pipeline at each given thread count n and requires every file of
 # runs/ci to be identical. The thread knobs, each set to n: RAYON_NUM_THREADS
 # (the one count the binaries read: fusion_core::runtime) for every stage,
-# FUSION_HEAD_THREADS (scripts/pipeline.sh: the fusion heads' count, else 1)
-# and FUSION_JOBS (the heads trained at once). Compared: weights, configs,
+# FUSION_HEAD_THREADS (scripts/pipeline.sh: the fusion heads' count, else 1),
+# FUSION_JOBS (the heads trained at once) and FUSION_PREPARE_THREADS (the
+# feature banks' step before them). Compared: weights, configs,
 # report.json, report.md, the CSVs and the figures; metrics.json and the
 # checkpoints' training history too, less their wall-clock fields (seconds,
 # samples_per_s, feature_extraction_s). The caches (runs/cache) are the
@@ -72,7 +73,7 @@ PY
 failed=0
 for n in "${counts[@]}"; do
   echo "== ci pipeline at RAYON_NUM_THREADS=$n =="
-  RAYON_NUM_THREADS=$n FUSION_HEAD_THREADS=$n FUSION_JOBS=$n scripts/pipeline.sh ci --force >"runs/ci-threads-$n.log" 2>&1 \
+  RAYON_NUM_THREADS=$n FUSION_HEAD_THREADS=$n FUSION_JOBS=$n FUSION_PREPARE_THREADS=$n scripts/pipeline.sh ci --force >"runs/ci-threads-$n.log" 2>&1 \
     || { echo "error: the pipeline failed at $n threads (runs/ci-threads-$n.log)" >&2; exit 1; }
   compare "$ref" runs/ci || failed=1
 done

@@ -59,6 +59,20 @@ jobs_at_once="${FUSION_JOBS:-$(nproc)}"
 head_threads="${FUSION_HEAD_THREADS:-1}"
 logs="runs/$profile/logs"
 mkdir -p "$logs"
+# First what the heads share, on FUSION_PREPARE_THREADS threads (default: one
+# per core): the decoded cache and each distinct feature bank
+# (crates/fusion-core/src/features/store.rs), so that no head builds a bank on
+# its one thread while the others wait on its lock. Bank rows do not depend
+# on the thread count (docs/performance.md, "Determinism").
+prepare_threads="${FUSION_PREPARE_THREADS:-$(nproc)}"
+head_cfgs=("$configs"/fusion-*.toml)
+stage "fusion-train --prepare: feature banks of ${#head_cfgs[@]} configs on $prepare_threads threads"
+if ! RAYON_NUM_THREADS="$prepare_threads" "$bin/fusion-train" --config "${head_cfgs[0]}" --prepare "${head_cfgs[@]:1}" > "$logs/prepare.log" 2>&1; then
+  echo "error: fusion-train --prepare failed; the end of $logs/prepare.log:" >&2
+  tail -5 "$logs/prepare.log" >&2
+  exit 1
+fi
+grep -h 'computed' "$logs/prepare.log" | sed 's/^fusion */  /' || true
 stage "fusion-train: $(ls "$configs"/fusion-*.toml | wc -l) heads x seeds $seeds, $jobs_at_once at a time"
 failed=0
 running=0

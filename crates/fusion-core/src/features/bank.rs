@@ -138,7 +138,8 @@ impl Producers<'_> {
             if self.probes {
                 // [B, C, H, W] -> [B]: models::health::mean_entropy's bits in one pass.
                 let logits = self.seg.decode(&e)?.detach();
-                out.probes.extend(crate::ops::entropy::mean_entropy(&logits)?);
+                out.probes
+                    .extend(crate::ops::entropy::mean_entropy(&logits)?);
             }
         }
         out.probe_dim = if self.probes { RGB_PROBES } else { 0 };

@@ -441,7 +441,10 @@ pub fn load_config(config_path: &Path, opts: &RunOptions) -> Result<FusionTrainC
 }
 
 /// The training dataset of `cfg`, decoded (or read from its decoded cache).
-fn open_data(cfg: &FusionTrainConfig, reporter: &crate::reporter::Reporter) -> Result<TrainingData> {
+fn open_data(
+    cfg: &FusionTrainConfig,
+    reporter: &crate::reporter::Reporter,
+) -> Result<TrainingData> {
     open_training_data(
         STAGE,
         &cfg.train_data,
