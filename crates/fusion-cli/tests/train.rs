@@ -937,6 +937,51 @@ fn a_health_head_gets_the_same_weights_whichever_head_built_the_bank() {
     assert_eq!(common::tensors(&alone), common::tensors(&after));
 }
 
+/// `fusion-train --prepare` (the pipeline's step before the heads fan out)
+/// stores the bank on several threads and trains nothing; a head then
+/// reads that bank and trains the same weights as a head that built its
+/// bank itself on one thread.
+#[test]
+fn a_prepared_bank_is_read_by_the_head_and_gives_the_same_weights() {
+    let f = fixture();
+    std::thread::sleep(std::time::Duration::from_millis(2100));
+    let dir = tempfile::tempdir_in(&f.root).unwrap();
+    let cfg_of = |run: &str| {
+        let toml = gated_toml(f, &dir.path().join(run), "health-conditional", "");
+        write(&dir.path().join(format!("{run}.toml")), &toml)
+    };
+    let fusion = |args: &[&str], cache: &str, threads: &str| {
+        let out = std::process::Command::new(FUSION)
+            .args(args)
+            .env("FUSION_CACHE_DIR", dir.path().join(cache))
+            .env("RAYON_NUM_THREADS", threads)
+            .output()
+            .unwrap();
+        ok(&out);
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    let alone = cfg_of("alone");
+    let log = fusion(&["--config", &alone, "--seed", "1"], "cache-a", "1");
+    assert!(log.contains("computed, stored in"), "{log}");
+    let (prepared, other) = (cfg_of("prepared"), cfg_of("other"));
+    let log = fusion(
+        &["--config", &prepared, "--prepare", &other],
+        "cache-b",
+        "2",
+    );
+    assert!(log.contains("computed, stored in"), "{log}");
+    assert!(log.contains("read from"), "{log}");
+    assert!(!dir.path().join("prepared").exists());
+    assert!(!dir.path().join("other").exists());
+    let log = fusion(&["--config", &prepared, "--seed", "1"], "cache-b", "1");
+    assert!(log.contains("read from"), "{log}");
+    let weights = |run: &str| dir.path().join(run).join("seed-1/fusion.safetensors");
+    assert_eq!(
+        common::tensors(&weights("alone")),
+        common::tensors(&weights("prepared"))
+    );
+}
+
 #[test]
 fn bad_gate_settings_are_refused_with_the_field() {
     let f = fixture();
