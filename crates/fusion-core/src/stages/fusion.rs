@@ -518,8 +518,9 @@ fn features(
 /// "Determinism"), so the heads train the same weights either way.
 pub fn prepare_features(configs: &[PathBuf], reporter: &crate::reporter::Reporter) -> Result<()> {
     // The decoded images of the previous config, reused while the next one
-    // reads the same dataset the same way.
-    let mut open: Option<((PathBuf, [usize; 2], f32), TrainingData)> = None;
+    // reads the same dataset the same way (path, image sides, depth clip).
+    type DataKey = (PathBuf, [usize; 2], f32);
+    let mut open: Option<(DataKey, TrainingData)> = None;
     for path in configs {
         let cfg = load_config(path, &RunOptions::default())?;
         FailureInjector::new(cfg.failure.clone())
