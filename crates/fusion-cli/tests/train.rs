@@ -939,8 +939,8 @@ fn a_health_head_gets_the_same_weights_whichever_head_built_the_bank() {
 
 /// `fusion-train --prepare` (the pipeline's step before the heads fan out)
 /// stores the bank on several threads and trains nothing; a head then
-/// reads that bank and trains the same weights as a head that built its
-/// bank itself on one thread.
+/// reads that bank (and no pixels) and trains the same weights as a head
+/// that built its bank itself on one thread.
 #[test]
 fn a_prepared_bank_is_read_by_the_head_and_gives_the_same_weights() {
     let f = fixture();
@@ -975,6 +975,7 @@ fn a_prepared_bank_is_read_by_the_head_and_gives_the_same_weights() {
     assert!(!dir.path().join("other").exists());
     let log = fusion(&["--config", &prepared, "--seed", "1"], "cache-b", "1");
     assert!(log.contains("read from"), "{log}");
+    assert!(log.contains("pixels not read"), "{log}");
     let weights = |run: &str| dir.path().join(run).join("seed-1/fusion.safetensors");
     assert_eq!(
         common::tensors(&weights("alone")),

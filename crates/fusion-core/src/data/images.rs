@@ -230,6 +230,27 @@ impl Images {
         done(Images::from_decoded(ds, all, wanted)?, source, notes)
     }
 
+    /// The steer and episodes of `ds` with no pixels (no file read): for a
+    /// run whose inputs were computed from the pixels before, such as a
+    /// fusion head on a stored feature bank.
+    pub fn without_pixels(ds: &Dataset) -> Result<Images> {
+        let side = square_side(ds)?;
+        let none = Decoded {
+            n: ds.len(),
+            width: side,
+            height: side,
+            rgb: Vec::new(),
+            semantic: Vec::new(),
+            depth_m: Vec::new(),
+        };
+        let wanted = Wanted {
+            rgb: false,
+            labels: None,
+            depth_max_m: None,
+        };
+        Images::from_decoded(ds, none, wanted)
+    }
+
     /// The stage's view of decoded images: RGB moved as is, tags remapped
     /// and depth clipped and scaled in place (the same arithmetic as
     /// [`scale_depth`]); kinds not `wanted` are dropped.

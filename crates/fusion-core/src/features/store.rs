@@ -109,6 +109,34 @@ fn key(
     h.finalize().iter().map(|b| format!("{b:02x}")).collect()
 }
 
+/// The stored bank of `ds` (images `side` x `side`) for these producers and
+/// slots, when its file is there and valid; `None` otherwise (then
+/// [`build_stored`] builds it, or reports a damaged file and rebuilds it).
+/// Takes no lock: a bank file is written atomically, whole or not at all.
+#[allow(clippy::too_many_arguments)]
+pub fn read_stored(
+    p: &Producers<'_>,
+    inputs: &BankInputs<'_>,
+    ds: &Dataset,
+    side: usize,
+    rgb_slots: &[Slot<RgbDraw>],
+    depth_slots: &[Slot<DepthDraw>],
+    policy: &CachePolicy,
+) -> Result<Option<(SensorBank, BankSource)>> {
+    let fp = fingerprint(ds)?;
+    let k = key(&fp.sha256, p, inputs, side, rgb_slots, depth_slots);
+    let Some(path) = policy.file_for(ds, &format!("bank-{}", &k[..16])) else {
+        return Ok(None);
+    };
+    if !path.exists() {
+        return Ok(None);
+    }
+    Ok(read(&path, &k, p.probes)
+        .ok()
+        .flatten()
+        .map(|bank| (bank, BankSource::Stored(path))))
+}
+
 /// The bank of `ds` (whose decoded `images` are given) from its file when
 /// one with the same key is there, else built by [`build`] and stored
 /// atomically. `notes` gets a line for a damaged or unusable file.

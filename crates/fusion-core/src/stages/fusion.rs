@@ -480,18 +480,8 @@ fn features(
     let slots = training_slots(&cfg.failure, images.side);
     let mut notes = Vec::new();
     let (bank, source) = store::build_stored(
-        &bank::Producers {
-            seg: &producers.seg,
-            depth: &producers.depth,
-            probes: cfg.head.mode == fusion::FusionMode::HealthConditional,
-            decoder: producers.decoder,
-            max_depth_m: cfg.depth.max_depth_m,
-            batch: cfg.extract_batch,
-        },
-        &store::BankInputs {
-            seg_sha256: &producers.seg_file.sha256,
-            depth_sha256: &producers.depth_file.sha256,
-        },
+        &bank_producers(cfg, producers),
+        &bank_inputs(producers),
         ds,
         images,
         &slots.rgb,
@@ -508,6 +498,61 @@ fn features(
         source,
         seconds: t.elapsed().as_secs_f64(),
     })
+}
+
+/// What the bank of `cfg` is computed with.
+fn bank_producers<'a>(cfg: &FusionTrainConfig, producers: &'a Producers) -> bank::Producers<'a> {
+    bank::Producers {
+        seg: &producers.seg,
+        depth: &producers.depth,
+        probes: cfg.head.mode == fusion::FusionMode::HealthConditional,
+        decoder: producers.decoder,
+        max_depth_m: cfg.depth.max_depth_m,
+        batch: cfg.extract_batch,
+    }
+}
+
+fn bank_inputs(producers: &Producers) -> store::BankInputs<'_> {
+    store::BankInputs {
+        seg_sha256: &producers.seg_file.sha256,
+        depth_sha256: &producers.depth_file.sha256,
+    }
+}
+
+/// The training dataset of `cfg` without its pixels, and its bank, when the
+/// bank is stored (`fusion-train --prepare`, or an earlier head): a head
+/// needs only the steer, the episodes and the bank's rows, so it skips
+/// reading the decoded cache (1 GB on the paper data). `None` otherwise.
+fn stored_features(
+    cfg: &FusionTrainConfig,
+    producers: &Producers,
+) -> Result<Option<(crate::data::Dataset, crate::data::Images, Features)>> {
+    let t = Instant::now();
+    let dataset = crate::data::Dataset::open(&cfg.train_data)?;
+    for size in [cfg.seg.model.image_size, cfg.depth.model.image_size] {
+        crate::data::images::check_image_size(&dataset, size)?;
+    }
+    let images = crate::data::Images::without_pixels(&dataset)?;
+    let slots = training_slots(&cfg.failure, images.side);
+    let found = store::read_stored(
+        &bank_producers(cfg, producers),
+        &bank_inputs(producers),
+        &dataset,
+        images.side,
+        &slots.rgb,
+        &slots.depth,
+        &CachePolicy::from_env()?,
+    )?;
+    Ok(found.map(|(bank, source)| {
+        let seconds = t.elapsed().as_secs_f64();
+        let f = Features {
+            slots,
+            bank,
+            source,
+            seconds,
+        };
+        (dataset, images, f)
+    }))
 }
 
 /// `fusion-train --prepare`: the decoded cache and the stored bank of each
@@ -556,20 +601,34 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
     let injector = FailureInjector::new(cfg.failure.clone())
         .map_err(|e| Error::field(config_path, None, "failure", e.to_string()))?;
     let producers = load_producers(&cfg, config_path)?;
-    let TrainingData {
-        dataset: ds,
-        images,
-        load,
-    } = open_data(&cfg, &opts.reporter)?;
-    let dev = Device::Cpu;
-    let seed = cfg.training.seed;
-    let health = cfg.head.mode == fusion::FusionMode::HealthConditional;
+    let (ds, images, load, features) = match stored_features(&cfg, &producers)? {
+        Some((ds, images, f)) => (
+            ds,
+            images,
+            "(pixels not read: the bank is stored)".into(),
+            f,
+        ),
+        None => {
+            let data = open_data(&cfg, &opts.reporter)?;
+            let f = features(
+                &cfg,
+                &producers,
+                &data.dataset,
+                &data.images,
+                &opts.reporter,
+            )?;
+            (data.dataset, data.images, data.load.describe(), f)
+        }
+    };
     let Features {
         slots,
         bank,
         source: bank_source,
         seconds: extract_s,
-    } = features(&cfg, &producers, &ds, &images, &opts.reporter)?;
+    } = features;
+    let dev = Device::Cpu;
+    let seed = cfg.training.seed;
+    let health = cfg.head.mode == fusion::FusionMode::HealthConditional;
     let split = split_for_training(&ds, &images, &cfg.training)?;
     if split.train.len() < 2 {
         return Err(Error::invalid(
@@ -582,7 +641,7 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
         "{STAGE:<6} {}: {} samples {}, features in {extract_s:.1} s ({rows} corrupted rows{}; {}); {} train, {} validation",
         ds.root().display(),
         images.n,
-        load.describe(),
+        load,
         if health { ", with probes" } else { "" },
         bank_source.describe(),
         split.train.len(),
