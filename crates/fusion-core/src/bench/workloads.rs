@@ -202,7 +202,7 @@ impl HealthModels {
     /// (Mahalanobis distances, gate, fallback, certainty). `[1, 1]` steer.
     pub fn step(&self, rgb: &Tensor, depth: &Tensor) -> Result<Tensor> {
         let e = self.seg.encode(rgb)?; // [1, 3, 128, 128] -> [1, 64]
-        let entropy = crate::models::health::mean_entropy(&self.seg.decode(&e)?)?; // [1]
+        let entropy = crate::ops::entropy::mean_entropy(&self.seg.decode(&e)?)?; // [1]
         let d = self.depth.features(depth)?; // [1, 1, 128, 128] -> [1, 5]
         let map = depth.flatten_all()?.to_vec1::<f32>()?;
         let [invalid, far] = crate::models::health::depth_probes(&map);

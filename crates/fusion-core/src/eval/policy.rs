@@ -64,7 +64,7 @@ pub fn steer_frame(
     let e = seg.embed(&rgb_in)?; // [1, 64], as fusion-train's and evaluate's feature cache
     let probes = if head.needs_probes() {
         // The health head's probes, as features::bank computes them.
-        let entropy = crate::models::health::mean_entropy(&seg.decode(&e)?)?;
+        let entropy = crate::ops::entropy::mean_entropy(&seg.decode(&e)?)?;
         let map = depth_in.flatten_all()?.to_vec1::<f32>()?;
         let [invalid, far] = crate::models::health::depth_probes(&map);
         Some(Tensor::from_vec(

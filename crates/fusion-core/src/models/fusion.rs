@@ -878,7 +878,8 @@ impl FusionHead {
             // the road). A frame with only its depth gated keeps the head's
             // output (there is no RGB-only model besides the head).
             let rgb_gated = margin.narrow(1, 1, 1)?.gt(0f32)?; // u8 [B, 1]
-                                                               // The raw depth features, not the gate's blank replacement.
+
+            // The raw depth features, not the gate's blank replacement.
             let depth_net = fallback.forward(ungated_depth)?; // [B, 5] -> [B, 1]
             steer = rgb_gated.where_cond(&depth_net, &steer)?;
         }

@@ -11,7 +11,7 @@
 //! the class sum from 0, `ln`, `x - max - ln`, `exp(logp) * logp`, the class
 //! sum from 0, the negation), so its result is bit-identical; the mean over
 //! the pixels stays candle's (`Tensor::mean`, whose lane-wise sum we do not
-//! copy). Tested against the definition in `tests/entropy.rs`.
+//! copy). Tested against the definition in `tests/ops.rs`.
 
 use candle_core::{bail, Device, Result, Tensor};
 use rayon::prelude::*;
