@@ -51,7 +51,7 @@ common=(--batch "$BATCH" --seconds "$SECONDS_PER_CELL" --warmup "$WARMUP")
 load_before=$(cut -d' ' -f1-3 /proc/loadavg)
 candle_files=() torch_files=() loads=""
 for n in ${THREADS//,/ }; do
-    for stage in depth seg fusion fusion-infer; do
+    for stage in depth seg fusion fusion-infer health-infer; do
         l1=$(cut -d' ' -f1 /proc/loadavg)
         loads+="$stage/$n:$l1 "
         echo "bench.sh: $stage, $n thread(s), load average $l1" >&2

@@ -13,13 +13,29 @@ import json
 import sys
 
 
-def index(runs, kernels=None):
-    """Cells and latencies of the runs with these candle kernels (None: all,
-    for torch; candle runs from before the kernel choice count as "candle")."""
+def index(runs, kernels=None, latency="latency"):
+    """Cells and latencies (the runs' `latency` key: `latency` for
+    fusion-infer, `health_latency` for health-infer) of the runs with these
+    candle kernels (None: all, for torch; candle runs from before the kernel
+    choice count as "candle")."""
     runs = [r for r in runs if kernels is None or r.get("kernels", "candle") == kernels]
     cells = {(c["stage"], c["batch"], c["threads"]): c for r in runs for c in r["cells"]}
-    lat = {r["threads"]: r["latency"] for r in runs if r.get("latency")}
+    lat = {r["threads"]: r[latency] for r in runs if r.get(latency)}
     return cells, lat
+
+
+def latency_rows(fl, sl, tl):
+    """Rows of batch-1 medians and p90s by thread count: fused, stock, torch."""
+    nan = float("nan")
+    rows = []
+    for n in sorted((set(fl) | set(sl)) & set(tl)):
+        med = lambda d: d[n]["median_ms"] if n in d else nan
+        p90 = lambda d: d[n]["p90_ms"] if n in d else nan
+        rows.append(dict(threads=n, fused_median_ms=med(fl), fused_p90_ms=p90(fl),
+                         candle_median_ms=med(sl), candle_p90_ms=p90(sl),
+                         torch_median_ms=tl[n]["median_ms"], torch_p90_ms=tl[n]["p90_ms"],
+                         ratio=tl[n]["median_ms"] / med(fl)))
+    return rows
 
 
 def load(paths):
@@ -51,14 +67,9 @@ def main():
         f, c, t = sps(fc, k), sps(sc, k), tc[k]["samples_per_s"]
         rows.append(dict(stage=k[0], batch=k[1], threads=k[2], fused_samples_per_s=f,
                          candle_samples_per_s=c, torch_samples_per_s=t, ratio=f / t, stock_ratio=c / t))
-    lat_rows = []
-    for n in sorted((set(fl) | set(sl)) & set(tl)):
-        med = lambda d: d[n]["median_ms"] if n in d else nan
-        p90 = lambda d: d[n]["p90_ms"] if n in d else nan
-        lat_rows.append(dict(threads=n, fused_median_ms=med(fl), fused_p90_ms=p90(fl),
-                             candle_median_ms=med(sl), candle_p90_ms=p90(sl),
-                             torch_median_ms=tl[n]["median_ms"], torch_p90_ms=tl[n]["p90_ms"],
-                             ratio=tl[n]["median_ms"] / med(fl)))
+    lat_rows = latency_rows(fl, sl, tl)
+    health_rows = latency_rows(*(index(runs, k, "health_latency")[1] for runs, k in
+                                 ((candle["runs"], "fused"), (candle["runs"], "candle"), (torch["runs"], None))))
     versions = sorted({r["version"] for r in candle["runs"] + torch["runs"]})
     m = candle["machine"]
     lines = [f"machine: {m['cpu']} ({m['logical_cpus']} logical CPUs); {', '.join(versions)}"]
@@ -89,14 +100,21 @@ def main():
     lines += table([("stage", 6, "s"), ("batch", 5, "d"), ("threads", 7, "d"), ("fused s", 10, ".2f"),
                     ("stock s", 10, ".2f"), ("torch s", 10, ".2f")],
                    ["stage", "batch", "threads", "fused", "stock", "torch"], ep)
-    if lat_rows:
-        lines += ["", "batch-1 fusion inference latency (seg encoder + depth perception + head), ms;"
-                  " ratio = torch median / fused median (> 1: candle faster)", ""]
+    latency_tables = [
+        (lat_rows, "batch-1 fusion inference latency (seg encoder + depth perception + head), ms;"),
+        (health_rows, "batch-1 health-head inference latency (the gated health head of "
+                      "fusion-health-gate.toml with its health signals: seg encoder and decoder entropy, "
+                      "depth perception and fractions, Mahalanobis distances, gate, depth-net fallback), ms;"),
+    ]
+    for rows_l, title in latency_tables:
+        if not rows_l:
+            continue
+        lines += ["", title + " ratio = torch median / fused median (> 1: candle faster)", ""]
         lines += table([("threads", 7, "d"), ("fused median", 12, ".3f"), ("fused p90", 9, ".3f"),
                         ("stock median", 12, ".3f"), ("stock p90", 9, ".3f"), ("torch median", 12, ".3f"),
                         ("torch p90", 9, ".3f"), ("ratio", 6, ".3f")],
                        ["threads", "fused_median_ms", "fused_p90_ms", "candle_median_ms", "candle_p90_ms",
-                        "torch_median_ms", "torch_p90_ms", "ratio"], lat_rows)
+                        "torch_median_ms", "torch_p90_ms", "ratio"], rows_l)
     serve_rows = [dict(transport=l["transport"], kernels=r.get("kernels", "candle"), threads=r["threads"],
                        median_ms=l["latency"]["median_ms"], p90_ms=l["latency"]["p90_ms"],
                        server_ms=l["server_ms_median"], runs=l["latency"]["runs"])
@@ -115,7 +133,7 @@ def main():
     if a.json:
         with open(a.json, "w") as f:
             json.dump(dict(command=a.command, notes=a.note, machine=m, versions=versions, training=rows,
-                           epoch_8000=ep, latency=lat_rows, serve=serve_rows, candle=candle, torch=torch), f, indent=2)
+                           epoch_8000=ep, latency=lat_rows, health_latency=health_rows, serve=serve_rows, candle=candle, torch=torch), f, indent=2)
             f.write("\n")
 
 
