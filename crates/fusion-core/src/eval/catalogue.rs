@@ -416,6 +416,14 @@ pub struct Inputs<'a> {
     pub depth_net: &'a DepthNet,
 }
 
+impl Inputs<'_> {
+    /// Index in `heads` of the first seed of model entry `e` that `keep`
+    /// accepts (the detection, gate and calibration tables score one seed).
+    fn first_seed(&self, e: usize, keep: impl Fn(&FusionHead) -> bool) -> Option<usize> {
+        self.heads.iter().position(|h| h.entry == e && keep(h.head))
+    }
+}
+
 /// Builds the catalogue (see the module docs).
 pub fn run(inp: &Inputs<'_>) -> Result<Catalogue> {
     let base = &inp.sets[inp.base];
@@ -442,7 +450,7 @@ pub fn run(inp: &Inputs<'_>) -> Result<Catalogue> {
         let set = set_of(c);
         let p = picks(c, set);
         for e in 0..inp.models.len() {
-            if let Some(hi) = inp.heads.iter().position(|h| h.entry == e) {
+            if let Some(hi) = inp.first_seed(e, |_| true) {
                 let d = disagreement(inp.heads[hi].head, inp.depth_net, set.bank, &p)?;
                 outs[ci][hi].disagreement = Some(d);
             }
@@ -519,7 +527,7 @@ pub fn run(inp: &Inputs<'_>) -> Result<Catalogue> {
     let mut signals = Vec::new();
     let mut sig_index = Vec::new(); // (head index, signal index in status_signals)
     for e in 0..inp.models.len() {
-        if let Some(hi) = inp.heads.iter().position(|h| h.entry == e) {
+        if let Some(hi) = inp.first_seed(e, |_| true) {
             for (k, (name, _, _)) in status_signals(&outs[0][hi]).iter().enumerate() {
                 signals.push(format!("{}: {name}", inp.models[e]));
                 sig_index.push((hi, k));
@@ -576,11 +584,7 @@ pub fn run(inp: &Inputs<'_>) -> Result<Catalogue> {
     // ("none": its false alarms on the clean test set).
     let mut gate = Vec::new();
     for e in 0..inp.models.len() {
-        let Some(hi) = inp
-            .heads
-            .iter()
-            .position(|h| h.entry == e && h.head.has_gate())
-        else {
+        let Some(hi) = inp.first_seed(e, FusionHead::has_gate) else {
             continue;
         };
         for (ci, c) in cases.iter().enumerate() {
@@ -600,11 +604,7 @@ pub fn run(inp: &Inputs<'_>) -> Result<Catalogue> {
     // Calibration of every certainty head's first seed.
     let mut calibration = Vec::new();
     for e in 0..inp.models.len() {
-        let Some(hi) = inp
-            .heads
-            .iter()
-            .position(|h| h.entry == e && h.head.has_certainty())
-        else {
+        let Some(hi) = inp.first_seed(e, FusionHead::has_certainty) else {
             continue;
         };
         let mut cell = |weather: &str, condition: &str, out: &HeadOut, targets: &[f64]| {
