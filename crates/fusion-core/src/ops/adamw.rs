@@ -1,5 +1,5 @@
 //! The fused in-place AdamW update of f32 CPU tensors: the moments and the
-//! variable updated element by element in one pass each, with the same f32
+//! variable updated element by element in one pass, with the same f32
 //! operations in the same order as candle's tensor ops, so both give the same
 //! bits. The optimiser itself (state, steps, saving) is
 //! `crate::train::adamw`.
@@ -51,119 +51,121 @@ fn dense(l: &candle_core::Layout, n: usize) -> candle_core::Result<std::ops::Ran
     }
 }
 
-/// The variable's update in place, `theta <- f(theta, m, v, g)` with the old
-/// moments and the (contiguous) gradient held by the op: element by element
-/// the same f32 operations in the same order as the tensor path in
-/// [`crate::train::adamw::AdamW::step`] (`+ 0.0` and `* 1.0` are candle's affine terms), so both
-/// give the same bits, except for moments that [`moment`] flushes to 0.
-pub(crate) struct UpdateOp(pub(crate) Update, pub(crate) Tensor);
-
-/// Elements per piece of work of the in-place passes. The seg net's 1.4M
+/// Elements per piece of work of the in-place pass. The seg net's 1.4M
 /// parameters made the serial passes ~4 ms of a 30 ms batch-8 step at 2
 /// threads; variables below two pieces stay on the calling thread.
 pub(crate) const CHUNK: usize = 1 << 15;
 
-/// Runs `f` over matching chunks of `out` and the inputs (each as long as
-/// `out`), in parallel when `out` is long enough. Element-wise work gives the
-/// same bits however it is split.
-fn par_chunks<const N: usize>(
-    out: &mut [f32],
-    inputs: [&[f32]; N],
-    f: impl Fn(&mut [f32], [&[f32]; N]) + Sync,
-) {
+/// One AdamW step of a variable in place: `theta`, `m` and `v` updated
+/// together from the (contiguous) gradient `g` in one pass over the four
+/// buffers. Element by element the same f32 operations in the same order as
+/// the tensor path in [`crate::train::adamw::AdamW::step`] (`+ 0.0` and
+/// `* 1.0` are candle's affine terms), so both give the same bits, except for
+/// moments that [`moment`] flushes to 0.
+///
+/// Why one pass: three (the variable from the old moments, then each moment)
+/// read the gradient three times and the moments twice, 11 streams over the
+/// seg net's 1.4M parameters where this reads 4 and writes 3.
+pub(crate) fn step_in_place(
+    u: Update,
+    theta: &Tensor,
+    m: &Tensor,
+    v: &Tensor,
+    g: &Tensor,
+) -> candle_core::Result<()> {
+    let g = g.contiguous()?;
+    super::cpu::with_f32_slices(&[&g], "adamw", |gs| {
+        let g = gs[0];
+        with_f32_mut(theta, "variable", |t| {
+            with_f32_mut(m, "first moment", |m| {
+                with_f32_mut(v, "second moment", |v| {
+                    if [t.len(), m.len(), v.len()] != [g.len(); 3] {
+                        candle_core::bail!("adamw: fused update needs tensors of one size")
+                    }
+                    par_step(u, t, m, v, g);
+                    Ok(())
+                })?
+            })?
+        })?
+    })?
+}
+
+/// [`step_chunk`] over matching chunks of the four buffers (all as long),
+/// in parallel when they are long enough. Element-wise work gives the same
+/// bits however it is split.
+fn par_step(u: Update, t: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
     use rayon::prelude::*;
-    if out.len() < 2 * CHUNK {
-        return f(out, inputs);
+    if t.len() < 2 * CHUNK {
+        return step_chunk(u, t, m, v, g);
     }
-    out.par_chunks_mut(CHUNK).enumerate().for_each(|(i, o)| {
-        let at = i * CHUNK..i * CHUNK + o.len();
-        f(o, inputs.map(|v| &v[at.clone()]))
-    });
+    t.par_chunks_mut(CHUNK)
+        .zip(m.par_chunks_mut(CHUNK))
+        .zip(v.par_chunks_mut(CHUNK))
+        .zip(g.par_chunks(CHUNK))
+        .for_each(|(((t, m), v), g)| step_chunk(u, t, m, v, g));
 }
 
 super::simd::avx512_fn! {
-    /// [`moment`] over a chunk, in place.
-    fn moment_chunk(m: &mut [f32], g: &[f32], beta: f32, beta_c: f32, square: bool) {
-        for (mv, &gv) in m.iter_mut().zip(g) {
-            *mv = moment(*mv, gv, beta, beta_c, square);
-        }
-    }
-}
-
-super::simd::avx512_fn! {
-    /// The variable's update over a chunk (see [`UpdateOp`]).
-    fn update_chunk(u: Update, t: &mut [f32], m: &[f32], v: &[f32], g: &[f32]) {
-        for (((t, &mv), &vv), &gv) in t.iter_mut().zip(m).zip(v).zip(g) {
-            let next_m = moment(mv, gv, u.b1, u.b1c, false);
-            let next_v = moment(vv, gv, u.b2, u.b2c, true);
+    /// The update of a chunk (see [`step_in_place`]): the new moments, and
+    /// the variable from them.
+    fn step_chunk(u: Update, t: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
+        for (((t, mv), vv), &gv) in t.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g) {
+            let next_m = moment(*mv, gv, u.b1, u.b1c, false);
+            let next_v = moment(*vv, gv, u.b2, u.b2c, true);
             let m_hat = next_m * u.scale_m + 0.0;
             let v_hat = next_v * u.scale_v + 0.0;
             let adjusted = m_hat / (v_hat.sqrt() * 1.0 + u.eps);
             *t = (*t * u.decay + 0.0) - (adjusted * u.lr + 0.0);
+            (*mv, *vv) = (next_m, next_v);
         }
     }
 }
 
-/// One moment in place: `m <- b m + (1 - b) g` (or `g^2`); `(b, 1 - b, square)`.
-pub(crate) struct MomentOp(pub(crate) f32, pub(crate) f32, pub(crate) bool);
-
-impl candle_core::InplaceOp2 for MomentOp {
-    fn name(&self) -> &'static str {
-        "fusion-adamw-moment"
-    }
-
-    fn cpu_fwd(
-        &self,
-        m: &mut candle_core::CpuStorage,
-        lm: &candle_core::Layout,
-        g: &candle_core::CpuStorage,
-        lg: &candle_core::Layout,
-    ) -> candle_core::Result<()> {
-        use candle_core::CpuStorage;
-        let (CpuStorage::F32(m), CpuStorage::F32(g)) = (m, g) else {
-            candle_core::bail!("adamw: fused update needs f32 CPU tensors")
-        };
-        let n = lm.shape().elem_count();
-        let (rm, rg) = (dense(lm, n)?, dense(lg, n)?);
-        let MomentOp(beta, beta_c, square) = *self;
-        par_chunks(&mut m[rm], [&g[rg]], |m, [g]| {
-            moment_chunk(m, g, beta, beta_c, square)
-        });
-        Ok(())
-    }
+/// Runs `f` on the elements of a contiguous f32 CPU tensor, mutably, under
+/// the write lock of its storage (candle's in-place op); `what` names the
+/// tensor in errors. Nested calls lock the tensors one after another, so
+/// they must be distinct storages.
+fn with_f32_mut<R>(
+    t: &Tensor,
+    what: &'static str,
+    f: impl FnOnce(&mut [f32]) -> R,
+) -> candle_core::Result<R> {
+    let op = MutOp {
+        what,
+        f: std::cell::Cell::new(Some(f)),
+        out: std::cell::Cell::new(None),
+    };
+    t.inplace_op1(&op)?;
+    op.out
+        .into_inner()
+        .ok_or_else(|| candle_core::Error::Msg(format!("adamw: {what} was not updated")))
 }
 
-impl candle_core::InplaceOp3 for UpdateOp {
+/// The in-place op of [`with_f32_mut`]: `f` once, its result kept.
+struct MutOp<F, R> {
+    what: &'static str,
+    f: std::cell::Cell<Option<F>>,
+    out: std::cell::Cell<Option<R>>,
+}
+
+impl<F: FnOnce(&mut [f32]) -> R, R> candle_core::InplaceOp1 for MutOp<F, R> {
     fn name(&self) -> &'static str {
-        "fusion-adamw-update"
+        "fusion-adamw-step"
     }
 
     fn cpu_fwd(
         &self,
-        theta: &mut candle_core::CpuStorage,
-        lt: &candle_core::Layout,
-        m: &candle_core::CpuStorage,
-        lm: &candle_core::Layout,
-        v: &candle_core::CpuStorage,
-        lv: &candle_core::Layout,
+        s: &mut candle_core::CpuStorage,
+        l: &candle_core::Layout,
     ) -> candle_core::Result<()> {
-        use candle_core::{bail, CpuStorage};
-        let u = self.0;
-        let (g, lg) = self.1.storage_and_layout();
-        let (
-            CpuStorage::F32(theta),
-            CpuStorage::F32(m),
-            CpuStorage::F32(v),
-            candle_core::Storage::Cpu(CpuStorage::F32(g)),
-        ) = (theta, m, v, &*g)
-        else {
-            bail!("adamw: fused update needs f32 CPU tensors")
+        let candle_core::CpuStorage::F32(data) = s else {
+            candle_core::bail!("adamw: fused update needs an f32 {}", self.what)
         };
-        let n = lt.shape().elem_count();
-        let (rt, rm, rv, rg) = (dense(lt, n)?, dense(lm, n)?, dense(lv, n)?, dense(lg, n)?);
-        par_chunks(&mut theta[rt], [&m[rm], &v[rv], &g[rg]], |t, [m, v, g]| {
-            update_chunk(u, t, m, v, g)
-        });
+        let r = dense(l, l.shape().elem_count())?;
+        let Some(f) = self.f.take() else {
+            candle_core::bail!("adamw: {} updated twice", self.what)
+        };
+        self.out.set(Some(f(&mut data[r])));
         Ok(())
     }
 }

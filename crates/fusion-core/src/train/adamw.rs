@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 use super::gradients::{BatchLoss, Gradients};
 use crate::data::io;
 use crate::error::{one_line, Error, Result};
-use crate::ops::adamw::{in_place, MomentOp, Update, UpdateOp};
+use crate::ops::adamw::{in_place, step_in_place, Update};
 
 /// Optimiser settings (TOML `[optimiser]`); defaults are PyTorch's AdamW.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -214,13 +214,9 @@ impl AdamW {
                 continue;
             };
             if in_place(&[s.var.as_tensor(), s.m.as_tensor(), s.v.as_tensor(), g]) {
-                // In place, no temporaries: the variable from the old moments
-                // (its pass recomputes the new ones), then each moment.
-                let g = g.contiguous()?;
+                // In place, no temporaries, one pass over the four buffers.
                 let (m, v) = (s.m.as_tensor(), s.v.as_tensor());
-                s.var.inplace_op3(m, v, &UpdateOp(update, g.clone()))?;
-                m.inplace_op2(&g, &MomentOp(update.b1, update.b1c, false))?;
-                v.inplace_op2(&g, &MomentOp(update.b2, update.b2c, true))?;
+                step_in_place(update, s.var.as_tensor(), m, v, g)?;
                 continue;
             }
             // Same operations, in the same order, as candle_nn::AdamW::step.
