@@ -164,6 +164,44 @@ pub fn add_into(acc: &mut [f32], v: &[f32]) {
     }
 }
 
+/// Elements per job of [`par_add_in_order`] (64 KB); shorter sums stay on
+/// the calling thread.
+const ADD_CHUNK: usize = 1 << 14;
+
+/// `sum += parts[0]`, then `+= parts[1]`, ...: every element gets the same
+/// additions in the same order as [`add_into`] called part after part, so
+/// the same bits however the pool splits the elements. Each part is at
+/// least as long as `sum`.
+pub fn par_add_in_order(sum: &mut [f32], parts: &[&[f32]]) {
+    use rayon::prelude::*;
+    let add = |at: usize, s: &mut [f32]| {
+        for p in parts {
+            add_into(s, &p[at..at + s.len()]);
+        }
+    };
+    if sum.len() < 2 * ADD_CHUNK || parts.is_empty() {
+        return add(0, sum);
+    }
+    sum.par_chunks_mut(ADD_CHUNK)
+        .enumerate()
+        .for_each(|(i, s)| add(i * ADD_CHUNK, s));
+}
+
+/// `src^T` (`[c, r]`) of a row-major `src [r, c]`, each value as `0.0 + v`
+/// (what [`transpose_add`] onto zeros gives: `-0.0` becomes `0.0`), the
+/// result's rows in groups over the pool ([`par_zeroed`]).
+pub fn par_transpose(src: &[f32], r: usize, c: usize) -> Vec<f32> {
+    assert!(src.len() >= r * c, "transpose: {} < {r}x{c}", src.len());
+    let (dst, _) = par_zeroed(c, r, 0, |cols, part: &mut [f32]| {
+        for (i, row) in src.chunks_exact(c).take(r).enumerate() {
+            for (j, &v) in row[cols.clone()].iter().enumerate() {
+                part[j * r + i] += v;
+            }
+        }
+    });
+    dst
+}
+
 /// As [`par_ranges`], with each group's own part of `out` (`per` elements per
 /// item, `out.len() >= n * per`; `per = 0` gives empty parts). A single
 /// group, or fewer than [`SERIAL_BELOW`] output elements in all (with `per >
@@ -447,6 +485,42 @@ mod tests {
         let mut dst = [1.0; 6]; // [3, 2]
         transpose_add(&src, 2, 3, &mut dst);
         assert_eq!(dst, [2.0, 5.0, 3.0, 6.0, 4.0, 7.0]);
+    }
+
+    #[test]
+    fn parallel_sum_and_transpose_give_the_serial_bits_on_any_pool() {
+        // Long enough for several jobs and a ragged tail; values whose sums
+        // round differently in another order, and a -0.0.
+        let (r, c) = (3 * ADD_CHUNK / 64 + 7, 67);
+        let mut rng = fusion_sim::Rng::new(5);
+        let mut val = || (rng.normal() * 10f64.powi((rng.normal() * 3.0) as i32)) as f32;
+        let parts: Vec<Vec<f32>> = (0..5)
+            .map(|_| (0..r * c).map(|_| val()).collect())
+            .collect();
+        let mut want = parts[0].clone();
+        want[3] = -0.0;
+        let first = want.clone();
+        for p in &parts[1..] {
+            add_into(&mut want, p);
+        }
+        let mut want_t = vec![0f32; r * c];
+        transpose_add(&first, r, c, &mut want_t);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        for threads in [1, 2, 3] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("a pool");
+            pool.install(|| {
+                let mut got = first.clone();
+                let rest: Vec<&[f32]> = parts[1..].iter().map(|p| p.as_slice()).collect();
+                par_add_in_order(&mut got, &rest);
+                assert_eq!(bits(&got), bits(&want), "sum, {threads} threads");
+                let t = par_transpose(&first, r, c);
+                assert_eq!(bits(&t), bits(&want_t), "transpose, {threads} threads");
+            });
+        }
+        assert_eq!(par_transpose(&first, r, c)[3 * r].to_bits(), 0f32.to_bits());
     }
 
     #[test]

@@ -36,8 +36,8 @@
 use super::conv2d::ConvSample;
 use super::conv_transpose2d::ConvTransposeSample;
 use super::cpu::{
-    add_into, par_ranges, par_zeroed, relu_grad, relu_in_place, transpose_add, with_scratch,
-    SampleKernel,
+    add_into, par_add_in_order, par_ranges, par_transpose, par_zeroed, relu_grad, relu_in_place,
+    with_scratch, SampleKernel,
 };
 use super::cross_entropy::{ce_sample, weight_sum};
 use super::gemm::{par_matmul, Mat};
@@ -368,23 +368,29 @@ impl<'l, 'a, S: SampleKernel> Chain<'l, 'a, S> {
         lens.map(|(w, b)| (vec![0f32; w], vec![0f32; b])).collect()
     }
 
-    /// Adds the groups' partials in order and transposes each `dW^T` into `dW`.
+    /// Adds the groups' partials in order and transposes each `dW^T` into
+    /// `dW`, both over the pool (element-wise: the same bits as one thread
+    /// adding the groups one after another).
+    ///
+    /// Why over the pool: at batch 32 this adds 7 partials of the 0.35M
+    /// conv weights per chain, about 20 MB of memory traffic that one
+    /// thread did while the others waited.
     fn reduce(&self, parts: Vec<Partials>) -> Partials {
         let mut parts = parts.into_iter();
         let mut sum = parts.next().unwrap_or_default();
-        for p in parts {
-            for ((sw, sb), (pw, pb)) in sum.iter_mut().zip(p) {
-                add_into(sw, &pw);
-                add_into(sb, &pb);
+        let rest: Vec<Partials> = parts.collect();
+        for (l, (sw, sb)) in sum.iter_mut().enumerate() {
+            let ws: Vec<&[f32]> = rest.iter().map(|p| p[l].0.as_slice()).collect();
+            par_add_in_order(sw, &ws);
+            for p in &rest {
+                add_into(sb, &p[l].1);
             }
         }
         sum.into_iter()
             .zip(self.layers)
             .map(|((dwt, db), layer)| {
                 let (r, c) = layer.shape.dwt_dims();
-                let mut dw = vec![0f32; dwt.len()];
-                transpose_add(&dwt, r, c, &mut dw);
-                (dw, db)
+                (par_transpose(&dwt, r, c), db)
             })
             .collect()
     }
