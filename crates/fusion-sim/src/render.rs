@@ -185,6 +185,11 @@ struct LocalSolid {
     /// Screen rectangle (inclusive), in pixels.
     cols: (u32, u32),
     rows: (u32, u32),
+    /// Below every ray parameter at which it can be hit, by a margin
+    /// well above the rounding of [`LocalSolid::intersect`]: a ray whose
+    /// nearest hit so far is at most this misses it (a ray's parameter is
+    /// the camera-forward distance, at least its bounding box's nearest corner's).
+    t_floor: f32,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -207,8 +212,15 @@ pub struct Renderer {
     camera: CameraSpec,
     /// Camera-frame rays (forward = 1, right, down) per pixel.
     rays: Vec<[f32; 2]>,
+    /// This frame's world-frame rays per pixel ([`Basis::ray`]), computed once
+    /// for the ground, the solids and the shading.
+    dirs: Vec<[f32; 3]>,
     hits: Vec<Hit>,
     segments: Vec<LocalSegment>,
+    /// Per segment, a disk around its centreline ([`SegmentBound`]).
+    bounds: Vec<SegmentBound>,
+    /// Per run of pixels, the segments that can hold its ground points.
+    near: NearSegments,
     solids: Vec<LocalSolid>,
 }
 
@@ -224,8 +236,11 @@ impl Renderer {
         Renderer {
             camera,
             rays,
+            dirs: Vec::new(),
             hits: Vec::new(),
             segments: Vec::new(),
+            bounds: Vec::new(),
+            near: NearSegments::default(),
             solids: Vec::new(),
         }
     }
@@ -244,6 +259,21 @@ impl Renderer {
         noise_seed: u64,
         out: &mut Frame,
     ) {
+        self.render_searching(world, pose, atmosphere, noise_seed, out, Search::Pruned);
+    }
+
+    /// [`Renderer::render`], pruning the per-pixel searches or not (the
+    /// tests check that pruning changes no pixel).
+    pub(crate) fn render_searching(
+        &mut self,
+        world: &World,
+        pose: ViewPose,
+        atmosphere: &Atmosphere,
+        noise_seed: u64,
+        out: &mut Frame,
+        search: Search,
+    ) {
+        let pruned = search == Search::Pruned;
         let cam = self.camera;
         let w = cam.width;
         if out.width != w || out.height != cam.height {
@@ -275,17 +305,36 @@ impl Renderer {
             curb_h: tc.curb_height as f32,
             oz,
         };
+        self.dirs.clear();
+        self.dirs
+            .extend(self.rays.iter().map(|&[u, v]| basis.ray(u, v)));
+        debug_assert_eq!(self.bounds.len(), self.segments.len());
+        self.near.gather(&self.bounds, &self.dirs, w, &ground);
         self.hits.clear();
-        for &[u, v] in &self.rays {
-            let d = basis.ray(u, v);
-            self.hits.push(ground.intersect(&self.segments, d));
+        for (row, row_dirs) in self.dirs.chunks_exact(w as usize).enumerate() {
+            let row_z = self.near.row_z[row];
+            for (k, run) in row_dirs.chunks(RUN_PX as usize).enumerate() {
+                let near = self.near.of(row * self.near.runs_per_row as usize + k);
+                for &d in run {
+                    // The lists hold for the ray height they were gathered for
+                    // (every ray of a row has it: the renderer has no roll).
+                    let near = if pruned && d[2] == row_z {
+                        near
+                    } else {
+                        self.near.everything()
+                    };
+                    self.hits.push(ground.intersect(&self.segments, near, d));
+                }
+            }
         }
         for solid in &self.solids {
             for row in solid.rows.0..=solid.rows.1 {
                 for col in solid.cols.0..=solid.cols.1 {
                     let i = (row * w + col) as usize;
-                    let [u, v] = self.rays[i];
-                    let d = basis.ray(u, v);
+                    if pruned && self.hits[i].t <= solid.t_floor {
+                        continue;
+                    }
+                    let d = self.dirs[i];
                     if let Some(hit) = solid.intersect([0.0, 0.0, oz], d, self.hits[i].t) {
                         self.hits[i] = hit;
                     }
@@ -296,8 +345,7 @@ impl Renderer {
         let offset = [cam_x as f32, cam_y as f32];
         let sun = atmosphere.sun_direction();
         for (i, hit) in self.hits.iter().enumerate() {
-            let [u, v] = self.rays[i];
-            let d = basis.ray(u, v);
+            let d = self.dirs[i];
             let rgb = shade(hit, d, [offset[0], offset[1], oz], atmosphere, sun);
             out.rgb[i * 3..i * 3 + 3].copy_from_slice(&rgb.map(to_u8));
             out.depth_m[i] = hit.t.min(MAX_DEPTH_M);
@@ -310,7 +358,9 @@ impl Renderer {
 
     fn prepare_segments(&mut self, world: &World, s: f64, cam_x: f64, cam_y: f64, yaw: f64) {
         self.segments.clear();
+        self.bounds.clear();
         let rel = |p: [f64; 2]| [(p[0] - cam_x) as f32, (p[1] - cam_y) as f32];
+        let rel64 = |p: [f64; 2]| [p[0] - cam_x, p[1] - cam_y];
         let track = &world.track;
         let segments: Vec<&Segment> = match &world.town {
             None => {
@@ -329,13 +379,20 @@ impl Renderer {
                     }
                     match piece {
                         RoadPiece::Street(seg) => streets.push(seg),
-                        RoadPiece::Junction(j) => self.segments.push(LocalSegment::Junction {
-                            centre: rel(j.centre),
-                            arms: j.arms,
-                            half_size: j.half_size as f32,
-                            corner_radius: j.corner_radius as f32,
-                            half_road: tc.half_road() as f32,
-                        }),
+                        RoadPiece::Junction(j) => {
+                            self.segments.push(LocalSegment::Junction {
+                                centre: rel(j.centre),
+                                arms: j.arms,
+                                half_size: j.half_size as f32,
+                                corner_radius: j.corner_radius as f32,
+                                half_road: tc.half_road() as f32,
+                            });
+                            // No offset at all outside its square.
+                            self.bounds.push(SegmentBound {
+                                centre: rel64(j.centre),
+                                radius: j.half_size * std::f64::consts::SQRT_2,
+                            });
+                        }
                     }
                 }
                 streets
@@ -372,6 +429,11 @@ impl Renderer {
                 }
             };
             self.segments.push(local);
+            // Every centreline point is within half the arc length of the middle one.
+            self.bounds.push(SegmentBound {
+                centre: rel64(seg.pose_at(seg.length / 2.0).0),
+                radius: seg.length / 2.0,
+            });
         }
     }
 
@@ -478,10 +540,12 @@ impl Renderer {
                     radius: radius as f32,
                 },
             };
+            let z_min = z.iter().copied().fold(f32::MAX, f32::min);
             self.solids.push(LocalSolid {
                 shape,
                 class: solid.class,
                 material: solid.material,
+                t_floor: z_min - (1e-3 * z_min.abs() + 0.01),
                 cols: (clamp(c0, w - 1.0), clamp(c1 + 1.0, w - 1.0)),
                 rows: (clamp(r0, h - 1.0), clamp(r1 + 1.0, h - 1.0)),
             });
@@ -544,6 +608,134 @@ fn dot(a: [f32; 3], b: [f32; 3]) -> f32 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
+/// How [`Renderer::render_searching`] searches per pixel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Search {
+    /// Only the segments near the pixel's run, and only the solids its
+    /// nearest hit so far leaves room for.
+    Pruned,
+    /// Every segment and every solid whose rectangle covers the pixel.
+    #[cfg_attr(not(test), allow(dead_code))]
+    Exhaustive,
+}
+
+/// A disk around a segment's centreline, relative to the camera: a point
+/// farther than `radius + x` from `centre` has no lateral offset of at most
+/// `x` on the segment (a larger one, or none).
+#[derive(Debug, Clone, Copy)]
+struct SegmentBound {
+    centre: [f64; 2],
+    radius: f64,
+}
+
+/// Pixels of a row that share one list of nearby segments.
+const RUN_PX: u32 = 16;
+
+/// Per run of [`RUN_PX`] pixels of a row, the segments on which its ground
+/// points (at curb height and on the road) can have a lateral offset of at
+/// most the sidewalk's outer edge. [`Ground::lateral`] over such a list
+/// gives what it gives over every segment whenever the answer matters:
+/// every segment left out has a larger offset there, or none.
+#[derive(Debug, Clone, Default)]
+struct NearSegments {
+    /// Every segment, in order (for rays the lists were not gathered for).
+    all: Vec<u32>,
+    /// The z of the rays of each row the lists were gathered for.
+    row_z: Vec<f32>,
+    runs_per_row: u32,
+    /// Segment indices, ascending per run, and where each run's list starts.
+    top: Vec<u32>,
+    top_start: Vec<u32>,
+    road: Vec<u32>,
+    road_start: Vec<u32>,
+}
+
+/// The segment lists [`Ground::intersect`] searches for one ray.
+#[derive(Debug, Clone, Copy)]
+struct Near<'a> {
+    top: &'a [u32],
+    road: &'a [u32],
+    /// Every segment: the road point's fallback when its list has no
+    /// offset within the bound (the curb-face case then needs the exact best).
+    all: &'a [u32],
+}
+
+impl NearSegments {
+    fn gather(&mut self, bounds: &[SegmentBound], dirs: &[[f32; 3]], w: u32, ground: &Ground) {
+        self.all.clear();
+        self.all.extend(0..bounds.len() as u32);
+        self.row_z.clear();
+        self.runs_per_row = w.div_ceil(RUN_PX);
+        for list in [&mut self.top, &mut self.road] {
+            list.clear();
+        }
+        self.top_start.clear();
+        self.road_start.clear();
+        self.top_start.push(0);
+        self.road_start.push(0);
+        let lateral = ground.walk_out as f64;
+        for row in dirs.chunks_exact(w as usize) {
+            let z = row[0][2];
+            self.row_z.push(z);
+            for run in row.chunks(RUN_PX as usize) {
+                // Rays at or above the horizon hit no ground (Ground::intersect).
+                if z < -1e-6 {
+                    let ends = [run[0], run[run.len() - 1]];
+                    for (list, height) in [(&mut self.top, ground.curb_h), (&mut self.road, 0.0)] {
+                        let t = ((height - ground.oz) / z) as f64;
+                        let [a, b] = ends.map(|d| [t * d[0] as f64, t * d[1] as f64]);
+                        near_run(bounds, a, b, lateral, list);
+                    }
+                }
+                self.top_start.push(self.top.len() as u32);
+                self.road_start.push(self.road.len() as u32);
+            }
+        }
+    }
+
+    /// The lists of run `k` (row-major).
+    fn of(&self, k: usize) -> Near<'_> {
+        Near {
+            top: &self.top[self.top_start[k] as usize..self.top_start[k + 1] as usize],
+            road: &self.road[self.road_start[k] as usize..self.road_start[k + 1] as usize],
+            all: &self.all,
+        }
+    }
+
+    fn everything(&self) -> Near<'_> {
+        Near {
+            top: &self.all,
+            road: &self.all,
+            all: &self.all,
+        }
+    }
+}
+
+/// Appends, in order, the segments whose bound, widened by `lateral`, meets
+/// the ground points of a run: they lie on the line from `a` to `b` (the
+/// run's end rays at one height), up to rounding, which the margin covers
+/// with room to spare.
+fn near_run(bounds: &[SegmentBound], a: [f64; 2], b: [f64; 2], lateral: f64, out: &mut Vec<u32>) {
+    let ab = [b[0] - a[0], b[1] - a[1]];
+    let len2 = ab[0] * ab[0] + ab[1] * ab[1];
+    let scale = a[0].abs() + a[1].abs() + b[0].abs() + b[1].abs();
+    for (i, bound) in bounds.iter().enumerate() {
+        let c = bound.centre;
+        let ac = [c[0] - a[0], c[1] - a[1]];
+        let k = if len2 > 0.0 {
+            ((ac[0] * ab[0] + ac[1] * ab[1]) / len2).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        let (dx, dy) = (ac[0] - k * ab[0], ac[1] - k * ab[1]);
+        let margin = 0.25 + 1e-4 * (scale + c[0].abs() + c[1].abs() + bound.radius);
+        let reach = bound.radius + lateral + margin;
+        if dx * dx + dy * dy <= reach * reach {
+            out.push(i as u32);
+        }
+    }
+}
+
 struct Ground {
     curb: f32,
     walk_out: f32,
@@ -552,12 +744,15 @@ struct Ground {
 }
 
 impl Ground {
-    fn lateral(segments: &[LocalSegment], p: [f32; 2]) -> Option<(f32, usize)> {
+    /// The smallest |lateral offset| of `p` over the segments `near` names,
+    /// the first of equals winning.
+    #[inline]
+    fn lateral(segments: &[LocalSegment], near: &[u32], p: [f32; 2]) -> Option<(f32, usize)> {
         let mut best: Option<(f32, usize)> = None;
-        for (i, seg) in segments.iter().enumerate() {
-            if let Some(d) = seg.lateral(p) {
+        for &i in near {
+            if let Some(d) = segments[i as usize].lateral(p) {
                 if best.is_none_or(|(b, _)| d.abs() < b.abs()) {
-                    best = Some((d, i));
+                    best = Some((d, i as usize));
                 }
             }
         }
@@ -566,13 +761,14 @@ impl Ground {
 
     /// Road, curb face, sidewalk or grass: the sidewalk and everything
     /// beyond it are a plane `curb_h` above the road.
-    fn intersect(&self, segments: &[LocalSegment], d: [f32; 3]) -> Hit {
+    fn intersect(&self, segments: &[LocalSegment], near: Near, d: [f32; 3]) -> Hit {
         if d[2] >= -1e-6 {
             return SKY_HIT;
         }
         let t_top = (self.curb_h - self.oz) / d[2];
         let p_top = [t_top * d[0], t_top * d[1]];
-        let top = Self::lateral(segments, p_top);
+        // Beyond `walk_out` everything is grass, so the near list suffices.
+        let top = Self::lateral(segments, near.top, p_top);
         let up = [0.0, 0.0, 1.0];
         match top {
             Some((lat, _)) if lat.abs() <= self.curb => {
@@ -580,7 +776,11 @@ impl Ground {
                 // unless it meets a curb face on the way down.
                 let t_road = -self.oz / d[2];
                 let p_road = [t_road * d[0], t_road * d[1]];
-                match Self::lateral(segments, p_road) {
+                let road = match Self::lateral(segments, near.road, p_road) {
+                    Some((lat, seg)) if lat.abs() <= self.walk_out => Some((lat, seg)),
+                    _ => Self::lateral(segments, near.all, p_road),
+                };
+                match road {
                     Some((lat_road, seg)) if lat_road.abs() <= self.curb => {
                         let a = lat_road.abs();
                         let marked = segments[seg].marked();
@@ -757,7 +957,8 @@ fn hash2(x: i32, y: i32) -> f32 {
     let mut h = (x as u32).wrapping_mul(0x8DA6_B343) ^ (y as u32).wrapping_mul(0xD816_3841);
     h = (h ^ (h >> 13)).wrapping_mul(0x5BD1_E995);
     h ^= h >> 15;
-    (h & 0x00FF_FFFF) as f32 / 16_777_216.0
+    // Times 2^-24 is exact, and the same as the division by 2^24.
+    (h & 0x00FF_FFFF) as f32 * (1.0 / 16_777_216.0)
 }
 
 /// Smooth value noise in [0, 1).
@@ -867,28 +1068,29 @@ fn shade(hit: &Hit, d: [f32; 3], origin: [f32; 3], a: &Atmosphere, sun: [f32; 3]
         origin[1] + hit.t * d[1],
         origin[2] + hit.t * d[2],
     ];
-    let grain = value_noise(p[0] * 3.1, p[1] * 3.1);
-    let blotch = value_noise(p[0] * 0.35 + 17.0, p[1] * 0.35);
+    // Evaluated only by the surfaces that use them.
+    let grain = || value_noise(p[0] * 3.1, p[1] * 3.1);
+    let blotch = || value_noise(p[0] * 0.35 + 17.0, p[1] * 0.35);
     let mut emissive: Rgb = [0.0; 3];
     let mut horizontal = false;
     let base: Rgb = match hit.surface {
         Surface::Asphalt => {
             horizontal = true;
-            let k = 0.28 + 0.05 * grain + 0.05 * blotch;
+            let k = 0.28 + 0.05 * grain() + 0.05 * blotch();
             [k, k, k * 1.04]
         }
         Surface::Marking => {
             horizontal = true;
-            mul([0.86, 0.85, 0.8], 0.92 + 0.08 * grain)
+            mul([0.86, 0.85, 0.8], 0.92 + 0.08 * grain())
         }
         Surface::Sidewalk => {
             horizontal = true;
             let tile =
                 ((p[0].rem_euclid(1.0) < 0.05) || (p[1].rem_euclid(1.0) < 0.05)) as u8 as f32;
-            mul([0.64, 0.61, 0.57], 0.95 + 0.08 * grain - 0.12 * tile)
+            mul([0.64, 0.61, 0.57], 0.95 + 0.08 * grain() - 0.12 * tile)
         }
         Surface::Curb => [0.74, 0.73, 0.7],
-        Surface::Grass => mul([0.3, 0.46, 0.17], 0.8 + 0.3 * blotch + 0.1 * grain),
+        Surface::Grass => mul([0.3, 0.46, 0.17], 0.8 + 0.3 * blotch() + 0.1 * grain()),
         Surface::Solid(material) => match material {
             Material::Facade {
                 palette,
@@ -911,10 +1113,10 @@ fn shade(hit: &Hit, d: [f32; 3], origin: [f32; 3], a: &Atmosphere, sun: [f32; 3]
                 } else if hit.normal[2] > 0.5 {
                     [0.35, 0.34, 0.33]
                 } else {
-                    mul(wall, 0.93 + 0.07 * grain)
+                    mul(wall, 0.93 + 0.07 * grain())
                 }
             }
-            Material::Wall => mul([0.62, 0.6, 0.56], 0.9 + 0.1 * grain),
+            Material::Wall => mul([0.62, 0.6, 0.56], 0.9 + 0.1 * grain()),
             Material::Fence => {
                 let slat = (hit.uv[0].rem_euclid(0.25) < 0.05) as u8 as f32;
                 mul([0.42, 0.33, 0.24], 1.0 - 0.35 * slat)
@@ -924,7 +1126,10 @@ fn shade(hit: &Hit, d: [f32; 3], origin: [f32; 3], a: &Atmosphere, sun: [f32; 3]
             Material::Bark => [0.3, 0.22, 0.15],
             Material::Paint { palette } => {
                 horizontal = hit.normal[2] > 0.5;
-                mul(PAINTS[palette as usize % PAINTS.len()], 0.95 + 0.05 * grain)
+                mul(
+                    PAINTS[palette as usize % PAINTS.len()],
+                    0.95 + 0.05 * grain(),
+                )
             }
             Material::Glass => [0.08, 0.1, 0.13],
             Material::Cloth { tone } => CLOTHES[tone as usize % CLOTHES.len()],

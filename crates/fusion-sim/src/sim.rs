@@ -637,6 +637,68 @@ pub fn turn_starts(cfg: &SimConfig, world_seed: u64, track_length_m: f64) -> Vec
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::render::Search;
+
+    /// The renderer's pruned searches (segments near a run of pixels,
+    /// solids behind the nearest hit skipped) render exactly what searching
+    /// every segment and solid renders: in both worlds, on straights,
+    /// curves and through junctions, among road users, dry and wet.
+    #[test]
+    fn the_renderers_pruned_searches_change_no_pixel() {
+        let town = SimConfig {
+            world: WorldKind::Town,
+            traffic: TrafficConfig {
+                lead_vehicles_per_km: 2.0,
+                oncoming_vehicles_per_km: 10.0,
+                parked_vehicles_per_km: 10.0,
+                pedestrians_per_km: 30.0,
+                crossings_per_km: 2.0,
+                traffic_lights: true,
+            },
+            ..SimConfig::default()
+        };
+        for cfg in [SimConfig::default(), town] {
+            let mut exhaustive = Renderer::new(cfg.camera);
+            let mut frame = Frame::new(cfg.camera.width, cfg.camera.height);
+            let mut compared = 0;
+            for (seed, weather) in [(3, Weather::ClearNoon), (11, Weather::HardRainSunset)] {
+                let mut sim = Simulator::new(cfg.clone(), weather, scenario(seed, 500.0));
+                for step in 0..400 {
+                    if step % 4 == 0 {
+                        let pose = ViewPose {
+                            x: sim.car.x,
+                            y: sim.car.y,
+                            yaw: sim.car.yaw,
+                            track_s: sim.s,
+                        };
+                        let seed = 17 + step;
+                        exhaustive.render_searching(
+                            &sim.world,
+                            pose,
+                            &sim.atmosphere,
+                            seed,
+                            &mut frame,
+                            Search::Exhaustive,
+                        );
+                        sim.renderer.render(
+                            &sim.world,
+                            pose,
+                            &sim.atmosphere,
+                            seed,
+                            &mut sim.frame,
+                        );
+                        assert!(sim.frame == frame, "{:?} step {step}", cfg.world);
+                        compared += 1;
+                    }
+                    let steer = sim.expert_steer();
+                    if sim.step(steer).end_of_road {
+                        break;
+                    }
+                }
+            }
+            assert!(compared > 150, "{:?}: {compared} frames", cfg.world);
+        }
+    }
 
     fn scenario(seed: u64, length: f64) -> Scenario {
         Scenario {
