@@ -17,7 +17,7 @@ use super::figures::{
 };
 use super::metrics::{huber, std_dev};
 use super::plots;
-use super::policy::{steer_frame, Blank};
+use super::policy::{Blank, FrameSteerer};
 use super::predict::{check_finite, predict, predict_depth_net, segment_set, targets, Predictions};
 use super::report::*;
 use super::tables::Table;
@@ -574,8 +574,10 @@ fn drive_model(
         rgb: !sensors.rgb_works(),
         depth: !sensors.depth_works(),
     };
+    // One steerer per drive: a blanked sensor's producer pass runs once.
+    let mut steerer = FrameSteerer::new(&p.seg, &p.depth, head, blank);
     drive(sim, weather, scenario, &cfg.closed_loop.drive, |frame| {
         let images = Images::from_frame(frame, p.max_depth_m);
-        steer_frame(&p.seg, &p.depth, head, &images, blank).map_or(0.0, |out| out.steer)
+        steerer.steer(&images).map_or(0.0, |out| out.steer)
     })
 }

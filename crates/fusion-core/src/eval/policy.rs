@@ -47,54 +47,141 @@ pub fn steer_frame(
     images: &Images,
     blank: Blank,
 ) -> Result<PolicyOutput> {
-    let dev = Device::Cpu;
-    let (mut rb, mut db) = (Vec::new(), Vec::new());
-    let side = images.side;
-    let depth_in = if blank.depth {
-        Tensor::zeros((1, 1, side, side), DType::F32, &dev)?
-    } else {
-        images.depth_batch(&[0], &mut db, &dev)?
-    };
-    let rgb_in = if blank.rgb {
-        Tensor::zeros((1, 3, side, side), DType::F32, &dev)?
-    } else {
-        images.rgb_batch(&[0], &mut rb, &dev)?
-    };
-    let d = depth.features(&depth_in)?; // [1, 5]
-    let e = seg.embed(&rgb_in)?; // [1, 64], as fusion-train's and evaluate's feature cache
-    let probes = if head.needs_probes() {
-        // The health head's probes, as features::bank computes them.
-        let entropy = crate::ops::entropy::mean_entropy(&seg.decode(&e)?)?;
-        let map = depth_in.flatten_all()?.to_vec1::<f32>()?;
-        let [invalid, far] = crate::models::health::depth_probes(&map);
-        Some(Tensor::from_vec(
-            vec![entropy[0], invalid, far],
-            (1, 3),
-            &dev,
-        )?)
-    } else {
-        None
-    };
-    let out = head.forward_with_probes(&d, &e, probes.as_ref())?;
-    let raw = f64::from(out.steer.flatten_all()?.to_vec1::<f32>()?[0]);
-    let row = |t: Option<Tensor>| -> Result<Option<Vec<f64>>> {
-        Ok(match t {
-            Some(t) => Some(
-                t.flatten_all()?
-                    .to_vec1::<f32>()?
-                    .into_iter()
-                    .map(f64::from)
-                    .collect(),
-            ),
-            None => None,
+    FrameSteerer::new(seg, depth, head, blank).steer(images)
+}
+
+/// What the producers make of one sensor's input: the depth features, or
+/// the seg embedding; plus that sensor's health probes when the head reads
+/// them (the seg decoder's mean entropy; the depth map's invalid and far
+/// fractions).
+#[derive(Clone)]
+struct SensorOutput {
+    features: Tensor,
+    probes: Option<Vec<f32>>,
+}
+
+/// [`steer_frame`] for a run of frames with the same nets and blanking (a
+/// drive). A blanked sensor's input is all zeros on every frame, so its
+/// producer pass (and probes) gives the same bits every time: it is run
+/// once, on the first frame, and reused.
+pub struct FrameSteerer<'a> {
+    seg: &'a SegNet,
+    depth: &'a DepthNet,
+    head: &'a FusionHead,
+    blank: Blank,
+    blanked_depth: Option<SensorOutput>,
+    blanked_rgb: Option<SensorOutput>,
+    rgb_buf: Vec<f32>,
+    depth_buf: Vec<f32>,
+}
+
+impl<'a> FrameSteerer<'a> {
+    pub fn new(
+        seg: &'a SegNet,
+        depth: &'a DepthNet,
+        head: &'a FusionHead,
+        blank: Blank,
+    ) -> FrameSteerer<'a> {
+        FrameSteerer {
+            seg,
+            depth,
+            head,
+            blank,
+            blanked_depth: None,
+            blanked_rgb: None,
+            rgb_buf: Vec::new(),
+            depth_buf: Vec::new(),
+        }
+    }
+
+    fn depth_output(&mut self, images: &Images) -> Result<SensorOutput> {
+        if let Some(out) = &self.blanked_depth {
+            return Ok(out.clone());
+        }
+        let dev = Device::Cpu;
+        let side = images.side;
+        let input = if self.blank.depth {
+            Tensor::zeros((1, 1, side, side), DType::F32, &dev)?
+        } else {
+            images.depth_batch(&[0], &mut self.depth_buf, &dev)?
+        };
+        let features = self.depth.features(&input)?; // [1, 5]
+        let probes = if self.head.needs_probes() {
+            // The health head's probes, as features::bank computes them.
+            let map = input.flatten_all()?.to_vec1::<f32>()?;
+            Some(crate::models::health::depth_probes(&map).to_vec())
+        } else {
+            None
+        };
+        let out = SensorOutput { features, probes };
+        if self.blank.depth {
+            self.blanked_depth = Some(out.clone());
+        }
+        Ok(out)
+    }
+
+    fn rgb_output(&mut self, images: &Images) -> Result<SensorOutput> {
+        if let Some(out) = &self.blanked_rgb {
+            return Ok(out.clone());
+        }
+        let dev = Device::Cpu;
+        let side = images.side;
+        let input = if self.blank.rgb {
+            Tensor::zeros((1, 3, side, side), DType::F32, &dev)?
+        } else {
+            images.rgb_batch(&[0], &mut self.rgb_buf, &dev)?
+        };
+        // [1, 64], as fusion-train's and evaluate's feature cache.
+        let features = self.seg.embed(&input)?;
+        let probes = if self.head.needs_probes() {
+            Some(crate::ops::entropy::mean_entropy(
+                &self.seg.decode(&features)?,
+            )?)
+        } else {
+            None
+        };
+        let out = SensorOutput { features, probes };
+        if self.blank.rgb {
+            self.blanked_rgb = Some(out.clone());
+        }
+        Ok(out)
+    }
+
+    /// The policy's output on the single sample of `images`.
+    pub fn steer(&mut self, images: &Images) -> Result<PolicyOutput> {
+        let d = self.depth_output(images)?;
+        let e = self.rgb_output(images)?;
+        let probes = match (&e.probes, &d.probes) {
+            (Some(entropy), Some(depth)) => Some(Tensor::from_vec(
+                vec![entropy[0], depth[0], depth[1]],
+                (1, 3),
+                &Device::Cpu,
+            )?),
+            _ => None,
+        };
+        let out = self
+            .head
+            .forward_with_probes(&d.features, &e.features, probes.as_ref())?;
+        let raw = f64::from(out.steer.flatten_all()?.to_vec1::<f32>()?[0]);
+        let row = |t: Option<Tensor>| -> Result<Option<Vec<f64>>> {
+            Ok(match t {
+                Some(t) => Some(
+                    t.flatten_all()?
+                        .to_vec1::<f32>()?
+                        .into_iter()
+                        .map(f64::from)
+                        .collect(),
+                ),
+                None => None,
+            })
+        };
+        Ok(PolicyOutput {
+            steer: raw.clamp(-1.0, 1.0),
+            raw,
+            multipliers: row(out.multipliers)?.map(|m| [m[0], m[1]]),
+            conditional: row(out.conditional)?,
         })
-    };
-    Ok(PolicyOutput {
-        steer: raw.clamp(-1.0, 1.0),
-        raw,
-        multipliers: row(out.multipliers)?.map(|m| [m[0], m[1]]),
-        conditional: row(out.conditional)?,
-    })
+    }
 }
 
 /// A file the policy was built from.
