@@ -136,14 +136,39 @@ impl Producers<'_> {
             out.dim = e.dim(1)?;
             out.values.extend(e.flatten_all()?.to_vec1::<f32>()?);
             if self.probes {
-                // [B, C, H, W] -> [B]: models::health::mean_entropy's bits in one pass.
-                let logits = self.seg.decode(&e)?.detach();
-                out.probes
-                    .extend(crate::ops::entropy::mean_entropy(&logits)?);
+                out.probes.extend(self.rgb_probes_of(&e)?);
             }
         }
         out.probe_dim = if self.probes { RGB_PROBES } else { 0 };
         Ok(())
+    }
+
+    /// The seg entropy probe of a batch of embeddings `e` `[B, 64]`:
+    /// `[B, C, H, W]` logits -> `[B]`, models::health::mean_entropy's bits
+    /// in one pass.
+    fn rgb_probes_of(&self, e: &Tensor) -> Result<Vec<f32>> {
+        let logits = self.seg.decode(e)?.detach();
+        Ok(crate::ops::entropy::mean_entropy(&logits)?)
+    }
+
+    /// The RGB probes of `rows`' embeddings, in the batches [`Self::rgb_rows`]
+    /// encodes them in (`ranges`), so each row gets the bits it would have
+    /// had if its probe had been computed with its embedding.
+    fn rgb_probes_of_rows(
+        &self,
+        rows: &SensorRows,
+        ranges: &[std::ops::Range<usize>],
+    ) -> Result<Vec<f32>> {
+        let mut probes = Vec::with_capacity(rows.len() * RGB_PROBES);
+        for r in ranges {
+            for start in (r.start..r.end).step_by(self.batch.max(1)) {
+                let end = (start + self.batch.max(1)).min(r.end);
+                let v = &rows.values[start * rows.dim..end * rows.dim];
+                let e = Tensor::from_slice(v, (end - start, rows.dim), &Device::Cpu)?;
+                probes.extend(self.rgb_probes_of(&e)?);
+            }
+        }
+        Ok(probes)
     }
 
     /// Depth rows of `maps` (scaled, already corrupted).
@@ -180,6 +205,23 @@ pub fn build(
     rgb_slots: &[Slot<RgbDraw>],
     depth_slots: &[Slot<DepthDraw>],
 ) -> Result<SensorBank> {
+    build_on(p, images, None, rgb_slots, depth_slots)
+}
+
+/// [`build`], taking the clean and blank rows (rows `0 ..= n`) from `clean`
+/// when given: a bank of the same images, producers and batch with no slots
+/// (the one the heads without corruptions use), whose rows are those that
+/// [`build`] would compute, bit for bit, since every row is computed in the
+/// same batches. Probes `clean` lacks are computed from its embeddings (the
+/// decoder alone, in the same batches); probes it has that `p` does not ask
+/// for are dropped.
+pub fn build_on(
+    p: &Producers<'_>,
+    images: &Images,
+    clean: Option<SensorBank>,
+    rgb_slots: &[Slot<RgbDraw>],
+    depth_slots: &[Slot<DepthDraw>],
+) -> Result<SensorBank> {
     let side = images.side;
     let px = side * side;
     let n = images.n;
@@ -190,20 +232,26 @@ pub fn build(
     }
     let rgb_of = |i: usize| images.rgb[i * 3 * px..(i + 1) * 3 * px].to_vec();
     let depth_of = |i: usize| images.depth[i * px..(i + 1) * px].to_vec();
-    let mut rgb = SensorRows::default();
-    let mut depth = SensorRows::default();
     let all: Vec<usize> = (0..n).collect();
     // A whole number of batches per step: the same batches as
     // `extract_features`, so clean rows are bit-identical to its cache.
     let step_len = p.batch.max(1) * (STEP / p.batch.max(1)).max(1);
-    for step in all.chunks(step_len) {
-        let ims: Vec<Vec<u8>> = step.iter().map(|&i| rgb_of(i)).collect();
-        p.rgb_rows(&ims, side, &mut rgb)?;
-        let maps: Vec<Vec<f32>> = step.iter().map(|&i| depth_of(i)).collect();
-        p.depth_rows(&maps, side, &mut depth)?;
-    }
-    p.rgb_rows(&[vec![0u8; 3 * px]], side, &mut rgb)?;
-    p.depth_rows(&[vec![0f32; px]], side, &mut depth)?;
+    let (mut rgb, mut depth) = match clean {
+        Some(c) => clean_rows_of(p, images, c)?,
+        None => {
+            let mut rgb = SensorRows::default();
+            let mut depth = SensorRows::default();
+            for step in all.chunks(step_len) {
+                let ims: Vec<Vec<u8>> = step.iter().map(|&i| rgb_of(i)).collect();
+                p.rgb_rows(&ims, side, &mut rgb)?;
+                let maps: Vec<Vec<f32>> = step.iter().map(|&i| depth_of(i)).collect();
+                p.depth_rows(&maps, side, &mut depth)?;
+            }
+            p.rgb_rows(&[vec![0u8; 3 * px]], side, &mut rgb)?;
+            p.depth_rows(&[vec![0f32; px]], side, &mut depth)?;
+            (rgb, depth)
+        }
+    };
     for slot in rgb_slots {
         for step in all.chunks(step_len) {
             let ims: Vec<Vec<u8>> = step
@@ -250,7 +298,68 @@ pub fn build(
     })
 }
 
+/// The clean and blank rows of `clean` (checked against `images`), with
+/// exactly the probes `p` asks for (see [`build_on`]).
+fn clean_rows_of(
+    p: &Producers<'_>,
+    images: &Images,
+    clean: SensorBank,
+) -> Result<(SensorRows, SensorRows)> {
+    let n = images.n;
+    let px = images.side * images.side;
+    if clean.n != n
+        || !clean.rgb_slots.is_empty()
+        || !clean.depth_slots.is_empty()
+        || clean.rgb.len() != n + 1
+        || clean.depth.len() != n + 1
+    {
+        return Err(Error::Compute(format!(
+            "clean rows of {} samples with {} slots given for a bank of {n} samples",
+            clean.n,
+            clean.rgb_slots.len() + clean.depth_slots.len()
+        )));
+    }
+    let (mut rgb, mut depth) = (clean.rgb, clean.depth);
+    if !p.probes {
+        for rows in [&mut rgb, &mut depth] {
+            (rows.probe_dim, rows.probes) = (0, Vec::new());
+        }
+        return Ok((rgb, depth));
+    }
+    if rgb.probe_dim == 0 {
+        // The batches `build` encodes the clean rows in, then the blank row alone.
+        rgb.probes = p.rgb_probes_of_rows(&rgb, &[0..n, n..n + 1])?;
+        rgb.probe_dim = RGB_PROBES;
+    }
+    if depth.probe_dim == 0 {
+        depth.probes = (0..n)
+            .flat_map(|i| depth_probes(&images.depth[i * px..(i + 1) * px]))
+            .chain(depth_probes(&vec![0f32; px]))
+            .collect();
+        depth.probe_dim = DEPTH_PROBES;
+    }
+    Ok((rgb, depth))
+}
+
 impl SensorBank {
+    /// The clean and blank rows alone (rows `0 ..= n`): the bank of the
+    /// same images and producers with no slots, for [`build_on`].
+    pub fn clean_part(&self) -> SensorBank {
+        let part = |rows: &SensorRows| SensorRows {
+            dim: rows.dim,
+            probe_dim: rows.probe_dim,
+            values: rows.values[..(self.n + 1) * rows.dim].to_vec(),
+            probes: rows.probes[..(self.n + 1) * rows.probe_dim].to_vec(),
+        };
+        SensorBank {
+            n: self.n,
+            depth: part(&self.depth),
+            rgb: part(&self.rgb),
+            rgb_slots: Vec::new(),
+            depth_slots: Vec::new(),
+        }
+    }
+
     /// Per-feature statistics of the clean samples `rows` (the training
     /// split), for the head's input standardisation (as
     /// [`crate::features::FeatureCache::input_stats`]).
@@ -322,5 +431,102 @@ impl SensorBank {
 
     pub fn depth_slot(&self, name: &str) -> Option<usize> {
         self.depth_slots.iter().position(|s| s == name)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::models::{DepthNetConfig, SegNetConfig};
+    use crate::train::corruption::{DepthOp, RgbOp};
+    use candle_core::DType;
+    use candle_nn::{VarBuilder, VarMap};
+
+    fn images(n: usize, side: usize) -> Images {
+        let mut rng = Rng::new(7);
+        Images {
+            side,
+            n,
+            rgb: (0..n * 3 * side * side)
+                .map(|_| rng.below(256) as u8)
+                .collect(),
+            labels: vec![0; n * side * side],
+            depth: (0..n * side * side).map(|_| rng.uniform() as f32).collect(),
+            steer: vec![0.0; n],
+            episode: vec![0; n],
+        }
+    }
+
+    /// Clean rows taken from a bank with no slots, with or without its
+    /// probes, give the bank `build` computes from scratch, bit for bit.
+    #[test]
+    fn a_bank_built_on_clean_rows_equals_one_built_from_scratch() {
+        let (seg_vm, depth_vm) = (VarMap::new(), VarMap::new());
+        let seg_cfg = SegNetConfig {
+            channels: vec![8, 16, 16, 16],
+            embedding_dim: 4,
+            n_classes: 3,
+            ..Default::default()
+        };
+        let seg = SegNet::new(
+            &seg_cfg,
+            VarBuilder::from_varmap(&seg_vm, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
+        let depth = DepthNet::new(
+            &DepthNetConfig::default(),
+            VarBuilder::from_varmap(&depth_vm, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
+        // 5 samples in batches of 2: a short last batch, as in real banks.
+        let ims = images(5, 128);
+        let p = Producers {
+            seg: &seg,
+            depth: &depth,
+            probes: true,
+            decoder: true,
+            max_depth_m: 50.0,
+            batch: 2,
+        };
+        let bare = Producers { probes: false, ..p };
+        let slots = || -> (Vec<Slot<RgbDraw>>, Vec<Slot<DepthDraw>>) {
+            let rgb: RgbDraw = Box::new(|_| RgbOp::Noise { sigma: 0.1 });
+            let depth: DepthDraw = Box::new(|_| DepthOp::Noise { sigma: 0.05 });
+            (
+                vec![Slot {
+                    name: "noise".into(),
+                    seed: 3,
+                    draw: rgb,
+                }],
+                vec![Slot {
+                    name: "noise".into(),
+                    seed: 4,
+                    draw: depth,
+                }],
+            )
+        };
+        let (rgb_slots, depth_slots) = slots();
+        for producers in [p, bare] {
+            let whole = build(&producers, &ims, &rgb_slots, &depth_slots).unwrap();
+            assert_eq!(whole.rgb.len(), 5 + 1 + 5);
+            // The rows differ (a net with dead units would prove nothing).
+            assert_ne!(whole.rgb.row(0), whole.rgb.row(1));
+            for clean_with in [p, bare] {
+                let clean = build(&clean_with, &ims, &[], &[]).unwrap();
+                if clean_with.probes == producers.probes {
+                    assert_eq!(clean, whole.clean_part());
+                }
+                let on = build_on(&producers, &ims, Some(clean), &rgb_slots, &depth_slots).unwrap();
+                assert_eq!(
+                    on, whole,
+                    "probes {} on clean probes {}",
+                    producers.probes, clean_with.probes
+                );
+            }
+        }
+        // Clean rows of other images are refused, not mixed in.
+        let other = build(&p, &images(4, 128), &[], &[]).unwrap();
+        let err = build_on(&p, &ims, Some(other), &rgb_slots, &depth_slots).unwrap_err();
+        assert!(err.to_string().contains("clean rows of 4 samples"), "{err}");
     }
 }

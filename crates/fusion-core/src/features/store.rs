@@ -32,7 +32,7 @@ use candle_core::{Device, Tensor};
 use fusion_sim::Rng;
 use sha2::{Digest, Sha256};
 
-use super::bank::{build, DepthDraw, Producers, RgbDraw, SensorBank, SensorRows, Slot};
+use super::bank::{build_on, DepthDraw, Producers, RgbDraw, SensorBank, SensorRows, Slot};
 use crate::data::cache::{checksum, fingerprint, CachePolicy};
 use crate::data::{io, Dataset, Images};
 use crate::error::{Error, Result};
@@ -177,7 +177,17 @@ pub fn build_stored(
         probes: p.probes || (store.is_some() && p.decoder),
         ..*p
     };
-    let mut bank = build(&with_probes, images, rgb_slots, depth_slots)?;
+    let clean = if rgb_slots.is_empty() && depth_slots.is_empty() {
+        None
+    } else {
+        stored_clean(&with_probes, inputs, ds, &fp.sha256, images.side, policy).map(
+            |(bank, path)| {
+                notes.push(format!("clean rows taken from {}", path.display()));
+                bank
+            },
+        )
+    };
+    let mut bank = build_on(&with_probes, images, clean, rgb_slots, depth_slots)?;
     let stored = match store {
         Some(path) => match write(&path, &k, &bank) {
             Ok(()) => Some(path),
@@ -194,6 +204,30 @@ pub fn build_stored(
         }
     }
     Ok((bank, BankSource::Built(stored)))
+}
+
+/// The stored bank of `ds` with no slots for these producers (the one of
+/// the heads without corruptions), when its file is there and valid: its
+/// rows are the clean and blank rows of every bank of `ds` with the same
+/// producers and batch ([`build_on`]), so a bank with slots takes them from
+/// it instead of encoding every clean sample again. Read with whatever
+/// probes it has (`build_on` computes the missing ones); anything wrong
+/// with it means the rows are computed.
+fn stored_clean(
+    p: &Producers<'_>,
+    inputs: &BankInputs<'_>,
+    ds: &Dataset,
+    fp: &str,
+    side: usize,
+    policy: &CachePolicy,
+) -> Option<(SensorBank, PathBuf)> {
+    let k = key(fp, p, inputs, side, &[], &[]);
+    let path = policy.file_for(ds, &format!("bank-{}", &k[..16]))?;
+    if !path.exists() {
+        return None;
+    }
+    let bank = read_rows(&path, &k).ok().flatten()?;
+    Some((bank, path))
 }
 
 /// An exclusive lock on `<path>.lock` (blocking), or `None` (with a note)
@@ -265,9 +299,25 @@ fn write(path: &Path, k: &str, bank: &SensorBank) -> Result<()> {
     io::save(path, &tensors, md)
 }
 
-/// The bank in `path` if its key is `k` (and it has probes when `probes`);
-/// `Ok(None)` for another key; an error names a damaged file.
+/// The bank in `path` if its key is `k` (and it has probes when `probes`;
+/// none when not); `Ok(None)` for another key; an error names a damaged file.
 fn read(path: &Path, k: &str, probes: bool) -> Result<Option<SensorBank>> {
+    let Some(mut bank) = read_rows(path, k)? else {
+        return Ok(None);
+    };
+    for rows in [&mut bank.depth, &mut bank.rgb] {
+        if probes && rows.probe_dim == 0 {
+            return Ok(None);
+        }
+        if !probes {
+            (rows.probe_dim, rows.probes) = (0, Vec::new());
+        }
+    }
+    Ok(Some(bank))
+}
+
+/// The bank in `path` if its key is `k`, with the probes it holds.
+fn read_rows(path: &Path, k: &str) -> Result<Option<SensorBank>> {
     let loaded = io::load(path, &Device::Cpu)?;
     let md = &loaded.metadata;
     if md.get(KEY_KEY).map(String::as_str) != Some(k) {
@@ -284,7 +334,7 @@ fn read(path: &Path, k: &str, probes: bool) -> Result<Option<SensorBank>> {
             .ok_or_else(|| bad(&format!("bank file: metadata {key} missing")))
     };
     let (rgb_slots, depth_slots) = (slots(KEY_RGB_SLOTS)?, slots(KEY_DEPTH_SLOTS)?);
-    let rows_of = |sensor: &str, slots: usize| -> Result<Option<SensorRows>> {
+    let rows_of = |sensor: &str, slots: usize| -> Result<SensorRows> {
         let mut out = SensorRows::default();
         for (part, dst) in [("values", 0), ("probes", 1)] {
             let name = format!("{sensor}.{part}");
@@ -312,20 +362,12 @@ fn read(path: &Path, k: &str, probes: bool) -> Result<Option<SensorBank>> {
                 (out.probe_dim, out.probes) = (dim, v);
             }
         }
-        if probes && out.probe_dim == 0 {
-            return Ok(None);
-        }
-        if !probes {
-            (out.probe_dim, out.probes) = (0, Vec::new());
-        }
-        Ok(Some(out))
+        Ok(out)
     };
-    let (Some(depth), Some(rgb)) = (
+    let (depth, rgb) = (
         rows_of("depth", depth_slots.len())?,
         rows_of("rgb", rgb_slots.len())?,
-    ) else {
-        return Ok(None);
-    };
+    );
     Ok(Some(SensorBank {
         n,
         depth,
