@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use candle_core::{DType, Device};
+use candle_core::{DType, Device, Tensor};
 use rayon::prelude::*;
 
 use super::artifacts::{Producers, TestSet};
@@ -76,6 +76,11 @@ pub fn targets(set: &TestSet) -> Vec<f64> {
     set.images.steer.iter().map(|&s| f64::from(s)).collect()
 }
 
+/// The seg net's classes of every clean sample of `set`, against its labels,
+/// and those of the samples `keep`. The decoder runs on the bank's
+/// embeddings (`SegNet::embed`, the ones the heads see), so the encoder is
+/// not run a second time; `batch` must be the bank's extraction batch, so
+/// that the decoder sees the same batches as the bank's entropy probe.
 pub fn segment_set(
     p: &Producers,
     set: &TestSet,
@@ -87,12 +92,17 @@ pub fn segment_set(
     let mut kept = Vec::new();
     let px = set.images.side * set.images.side;
     let all: Vec<usize> = (0..set.images.n).collect();
-    let mut buf = Vec::new();
-    for idx in all.chunks(batch) {
-        let x = set.images.rgb_batch(idx, &mut buf, &Device::Cpu)?;
-        // The argmax per sample over the thread pool (candle's runs on one
-        // thread); the same op on each sample, so the same classes.
-        let logits = candle_core::Module::forward(&p.seg, &x)?; // [B, C, H, W]
+    let rows = &set.bank.rgb;
+    for idx in all.chunks(batch.max(1)) {
+        let (first, b) = (idx[0], idx.len());
+        let e = Tensor::from_slice(
+            &rows.values[first * rows.dim..(first + b) * rows.dim],
+            (b, rows.dim),
+            &Device::Cpu,
+        )?; // [B, 64]
+            // The argmax per sample over the thread pool (candle's runs on one
+            // thread); the same op on each sample, so the same classes.
+        let logits = p.seg.decode(&e)?; // [B, C, H, W]
         let pred: Vec<Vec<u8>> = (0..idx.len())
             .into_par_iter()
             .map(|k| -> Result<Vec<u8>> {
