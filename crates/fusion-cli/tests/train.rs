@@ -994,6 +994,61 @@ fn a_prepared_bank_is_read_by_the_head_and_gives_the_same_weights() {
     );
 }
 
+/// A bank with corruption slots takes its clean and blank rows from the
+/// stored bank without slots (`fusion-train --prepare` builds that one
+/// first in the pipeline) and is the same file, byte for byte, as the bank
+/// built from scratch.
+#[test]
+fn a_corrupted_bank_takes_the_clean_banks_rows_and_is_the_same_file() {
+    let f = fixture();
+    std::thread::sleep(std::time::Duration::from_millis(2100));
+    let dir = tempfile::tempdir_in(&f.root).unwrap();
+    let gated = write(
+        &dir.path().join("gated.toml"),
+        &gated_toml(f, &dir.path().join("g"), "health-conditional", ""),
+    );
+    let clean_toml = gated_toml(f, &dir.path().join("c"), "conditional", "").replace(
+        "[failure.corruptions]\nrgb-dark = 0.1\ndepth-holes = 0.1\n",
+        "",
+    );
+    assert!(!clean_toml.contains("corruptions"));
+    let clean = write(&dir.path().join("clean.toml"), &clean_toml);
+    let prepare = |cfgs: &[&str], cache: &str| {
+        let mut args = vec!["--config", cfgs[0], "--prepare"];
+        args.extend(&cfgs[1..]);
+        let out = std::process::Command::new(FUSION)
+            .args(&args)
+            .env("FUSION_CACHE_DIR", dir.path().join(cache))
+            .output()
+            .unwrap();
+        ok(&out);
+        String::from_utf8_lossy(&out.stdout).into_owned()
+    };
+    let log = prepare(&[&clean, &gated], "cache-a");
+    assert!(log.contains("note: clean rows taken from"), "{log}");
+    let log = prepare(&[&gated], "cache-b");
+    assert!(!log.contains("clean rows taken from"), "{log}");
+    let banks = |cache: &str| -> Vec<std::path::PathBuf> {
+        let mut v: Vec<_> = fs::read_dir(dir.path().join(cache))
+            .unwrap()
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                let name = p.file_name().unwrap().to_string_lossy().into_owned();
+                name.contains("-bank-") && name.ends_with(".safetensors")
+            })
+            .collect();
+        v.sort();
+        v
+    };
+    let (a, b) = (banks("cache-a"), banks("cache-b"));
+    assert_eq!((a.len(), b.len()), (2, 1));
+    let same = a
+        .iter()
+        .find(|p| p.file_name() == b[0].file_name())
+        .expect("the corrupted bank in both caches");
+    assert!(fs::read(same).unwrap() == fs::read(&b[0]).unwrap());
+}
+
 #[test]
 fn bad_gate_settings_are_refused_with_the_field() {
     let f = fixture();
