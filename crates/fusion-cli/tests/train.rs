@@ -715,17 +715,19 @@ fn health_head_stores_its_fit_and_trains_with_corruptions() {
     let file = run_dir.join("fusion.safetensors");
     let names = tensor_list(&file);
     for want in [
-        "certainty.fc1.weight [10, 78]",
+        "certainty.fc1.weight [10, 79]",
         "certainty.fc2.weight [1, 10]",
-        "conditional.fc1.weight [10, 74]",
+        "conditional.fc1.weight [10, 75]",
         "conditional.fc2.weight [4, 10]",
         "control.fc1.weight [10, 73]",
+        "health.appearance.mean [96]",
+        "health.appearance.precision [96, 96]",
         "health.depth.mean [5]",
         "health.depth.precision [5, 5]",
         "health.embedding.mean [64]",
         "health.embedding.precision [64, 64]",
-        "health.signals.mean [5]",
-        "health.signals.std [5]",
+        "health.signals.mean [6]",
+        "health.signals.std [6]",
     ] {
         assert!(names.iter().any(|n| n == want), "{want} not in {names:?}");
     }
@@ -885,7 +887,11 @@ fn a_gated_head_stores_its_gate_and_a_second_seed_reads_the_stored_bank() {
             ("health.gate.depth.blank_features", 5),
             ("health.gate.depth.blank_probes", 2),
             ("health.gate.rgb.blank_embedding", 64),
-            ("health.gate.rgb.blank_probes", 1),
+            ("health.gate.rgb.blank_probes", 97),
+            ("health.gate.depth.median", 1),
+            ("health.gate.rgb.median", 1),
+            ("health.appearance.mean", 96),
+            ("health.appearance.precision", 96 * 96),
         ] {
             let v = tensor_values(&file, name);
             assert_eq!(v.len(), len, "{name}");
@@ -904,6 +910,12 @@ fn a_gated_head_stores_its_gate_and_a_second_seed_reads_the_stored_bank() {
                 ),
                 "{layer}"
             );
+        }
+        // The clean median lies below the threshold it scales.
+        for sensor in ["depth", "rgb"] {
+            let t = tensor_values(&file, &format!("health.gate.{sensor}.threshold"))[0];
+            let m = tensor_values(&file, &format!("health.gate.{sensor}.median"))[0];
+            assert!(m < t, "{sensor}: median {m}, threshold {t}");
         }
         // A blank depth map has every pixel invalid.
         assert_eq!(
@@ -1048,7 +1060,11 @@ fn a_gated_head_file_without_a_gate_tensor_is_refused_naming_it() {
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
     for cut_name in [
+        "health.appearance.mean",
+        "health.appearance.precision",
         "health.gate.rgb.threshold",
+        "health.gate.rgb.median",
+        "health.gate.depth.median",
         "health.gate.depth.blank_features",
         "health.gate.fallback.fc1.weight",
         "health.gate.fallback.fc2.bias",

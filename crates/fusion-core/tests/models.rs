@@ -173,6 +173,61 @@ fn seg_net_layer_shapes() {
 }
 
 #[test]
+fn the_appearance_statistics_are_the_first_convs_channel_means_and_stds() {
+    let (_, net) = build(1, |vb| SegNet::new(&SegNetConfig::default(), vb));
+    let x = uniform(&mut Rng::new(4), &[2, 3, 128, 128], 0.0, 1.0);
+    let (e, a) = net.embed_with_appearance(&x).unwrap();
+    // The embedding's bits are embed's.
+    assert_eq!(flat(&e), flat(&net.embed(&x).unwrap()));
+    assert_eq!(a.dims(), &[2, fusion_core::models::health::APPEARANCE_DIM]);
+    // By hand from the trace, in f64: conv1 means, stds, conv2 means, stds.
+    let trace = net.trace(&x).unwrap();
+    let av = flat(&a);
+    for r in 0..2 {
+        let mut want = Vec::new();
+        for layer in ["conv1", "conv2"] {
+            let t = &trace.iter().find(|(n, _)| n == layer).unwrap().1;
+            let (_, c, h, w) = t.dims4().unwrap();
+            let v = flat(&t.get(r).unwrap());
+            let px = h * w;
+            let mean: Vec<f64> = (0..c)
+                .map(|k| {
+                    v[k * px..(k + 1) * px]
+                        .iter()
+                        .map(|&x| f64::from(x))
+                        .sum::<f64>()
+                        / px as f64
+                })
+                .collect();
+            let std: Vec<f64> = (0..c)
+                .map(|k| {
+                    let m = mean[k];
+                    let ss: f64 = v[k * px..(k + 1) * px]
+                        .iter()
+                        .map(|&x| (f64::from(x) - m).powi(2))
+                        .sum();
+                    (ss / px as f64).sqrt()
+                })
+                .collect();
+            want.extend(mean);
+            want.extend(std);
+        }
+        for (k, w) in want.iter().enumerate() {
+            let got = f64::from(av[r * want.len() + k]);
+            assert!(
+                (got - w).abs() < 1e-5 * (1.0 + w.abs()),
+                "row {r} stat {k}: {got} vs {w}"
+            );
+        }
+    }
+    // A darker image moves them.
+    let dark = (x * 0.2).unwrap();
+    let (_, ad) = net.embed_with_appearance(&dark).unwrap();
+    let moved: f32 = flat(&ad).iter().zip(&av).map(|(a, b)| (a - b).abs()).sum();
+    assert!(moved > 1e-2, "{moved}");
+}
+
+#[test]
 fn a_samples_embedding_has_the_same_bits_in_any_batch() {
     // gemm takes other kernels for 1-4 rows than for more; `embed` (the
     // frozen-feature path: fusion-train, evaluate, the policy server) must
@@ -251,6 +306,40 @@ fn every_fusion_mode_gives_one_steering_value_and_bounded_multipliers() {
     assert_eq!(out.conditional.unwrap().dims(), &[b, 4]);
 }
 
+/// Probes of `b` rows, `[b, RGB_PROBES + DEPTH_PROBES]` row-major (entropy,
+/// 96 appearance statistics, invalid and far fractions), deterministic.
+fn health_probes(rng: &mut Rng, b: usize) -> (Vec<f32>, Tensor) {
+    use fusion_core::models::health::{DEPTH_PROBES, RGB_PROBES};
+    let w = RGB_PROBES + DEPTH_PROBES;
+    let v = flat(&randn(rng, &[b, w], 0.3))
+        .into_iter()
+        .enumerate()
+        // The fractions in [0, 1], as a depth map gives them.
+        .map(|(i, x)| {
+            if i % w >= RGB_PROBES {
+                x.abs().min(1.0)
+            } else {
+                x
+            }
+        })
+        .collect::<Vec<_>>();
+    let t = Tensor::from_slice(&v, (b, w), &Device::Cpu).unwrap();
+    (v, t)
+}
+
+/// `(rgb, depth)` probe columns of row-major probes `q`.
+fn split_probes(q: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    use fusion_core::models::health::{DEPTH_PROBES, RGB_PROBES};
+    let w = RGB_PROBES + DEPTH_PROBES;
+    let rgb = q.chunks(w).flat_map(|r| r[..RGB_PROBES].to_vec()).collect();
+    let depth = q.chunks(w).flat_map(|r| r[RGB_PROBES..].to_vec()).collect();
+    (rgb, depth)
+}
+
+fn flat(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+}
+
 #[test]
 fn the_health_head_needs_probes_and_its_certainty_never_trains_the_steer() {
     use fusion_core::models::health::{fit, N_SIGNALS};
@@ -258,12 +347,7 @@ fn the_health_head_needs_probes_and_its_certainty_never_trains_the_steer() {
     let mut rng = Rng::new(8);
     let d = randn(&mut rng, &[b, 5], 1.0);
     let e = randn(&mut rng, &[b, 64], 1.0);
-    let q = Tensor::from_vec(
-        (0..b * 3).map(|i| (i % 7) as f32 * 0.1).collect::<Vec<_>>(),
-        (b, 3),
-        &Device::Cpu,
-    )
-    .unwrap();
+    let (qv, q) = health_probes(&mut rng, b);
     let cfg = FusionConfig {
         mode: FusionMode::HealthConditional,
         certainty: true,
@@ -275,12 +359,12 @@ fn the_health_head_needs_probes_and_its_certainty_never_trains_the_steer() {
         head.forward_with_aux(&d, &e).is_err(),
         "no probes, no health"
     );
+    // The old three-column probes are refused, not misread.
+    let narrow = q.narrow(1, 0, 3).unwrap();
+    assert!(head.forward_with_probes(&d, &e, Some(&narrow)).is_err());
     // A fit on the batch itself: its own rows are near the mean.
     let rows: Vec<usize> = (0..b).collect();
-    let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let qv = flat(&q);
-    let rgb_q: Vec<f32> = qv.chunks(3).map(|r| r[0]).collect();
-    let depth_q: Vec<f32> = qv.chunks(3).flat_map(|r| [r[1], r[2]]).collect();
+    let (rgb_q, depth_q) = split_probes(&qv);
     let f = fit(&flat(&e), 64, &flat(&d), 5, &rgb_q, &depth_q, &rows).unwrap();
     head.set_health_fit(&vm, &f).unwrap();
     let out = head.forward_with_probes(&d, &e, Some(&q)).unwrap();
@@ -300,6 +384,32 @@ fn the_health_head_needs_probes_and_its_certainty_never_trains_the_steer() {
     );
     let h = flat(out.health.as_ref().unwrap());
     assert!(h_far[0] > h[0] + 1.0, "{} vs {}", h_far[0], h[0]);
+    // Shifted appearance statistics raise the appearance signal (column 2)
+    // and leave the embedding's alone.
+    let shifted: Vec<f32> = qv
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| {
+            if (1..97).contains(&(i % 99)) {
+                v + 3.0
+            } else {
+                v
+            }
+        })
+        .collect();
+    let qs = Tensor::from_slice(&shifted, (b, 99), &Device::Cpu).unwrap();
+    let h_app = flat(
+        &head
+            .forward_with_probes(&d, &e, Some(&qs))
+            .unwrap()
+            .health
+            .unwrap(),
+    );
+    for r in 0..b {
+        let k = r * N_SIGNALS;
+        assert!(h_app[k + 2] > h[k + 2] + 1.0, "row {r}");
+        assert_eq!(h_app[k], h[k], "row {r}");
+    }
     // The Laplace NLL reaches the certainty net only.
     let y = randn(&mut rng, &[b, 1], 0.1);
     let nll = fusion_core::train::loss::laplace_nll(&out.steer.detach(), s, &y).unwrap();
@@ -312,16 +422,46 @@ fn the_health_head_needs_probes_and_its_certainty_never_trains_the_steer() {
     }
 }
 
+/// Blank probes for a [`GateFit`]: entropy 2, appearance statistics 0.25.
+fn blank_rgb_probes() -> Vec<f32> {
+    let mut v = vec![0.25f32; fusion_core::models::health::RGB_PROBES];
+    v[0] = 2.0;
+    v
+}
+
+/// Whether each row's RGB is replaced by the gate: gated, and not trusted
+/// by the double-failure rule (hand-computed from the margins).
+fn rgb_replaced(margins: &[f32], gate: &fusion_core::models::health::GateFit) -> Vec<bool> {
+    use fusion_core::models::health::{normalised_margin, trust_rgb_in_double_failure};
+    margins
+        .chunks(2)
+        .map(|m| {
+            let (gd, ge) = (m[0] > 0.0, m[1] > 0.0);
+            // margin = score - threshold, so score = margin + threshold.
+            let nd = normalised_margin(
+                m[0] + gate.depth_threshold,
+                gate.depth_threshold,
+                gate.depth_median,
+            );
+            let ne = normalised_margin(
+                m[1] + gate.rgb_threshold,
+                gate.rgb_threshold,
+                gate.rgb_median,
+            );
+            ge && !(gd && trust_rgb_in_double_failure(nd, ne))
+        })
+        .collect()
+}
+
 #[test]
 fn the_health_gate_feeds_a_gated_sensor_exactly_its_blank_input() {
-    use fusion_core::models::health::{fit, GateFit};
-    let b = 8;
+    use fusion_core::models::health::{fit, GateFit, RGB_PROBES};
+    let b = 16;
+    let w = RGB_PROBES + 2;
     let mut rng = Rng::new(9);
     let d = randn(&mut rng, &[b, 5], 1.0);
     let e = randn(&mut rng, &[b, 64], 1.0);
-    let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let qv: Vec<f32> = (0..b * 3).map(|i| (i % 5) as f32 * 0.1).collect();
-    let q = Tensor::from_slice(&qv, (b, 3), &Device::Cpu).unwrap();
+    let (qv, q) = health_probes(&mut rng, b);
     let cfg = FusionConfig {
         mode: FusionMode::HealthConditional,
         certainty: true,
@@ -334,38 +474,41 @@ fn the_health_gate_feeds_a_gated_sensor_exactly_its_blank_input() {
     assert!(head.has_gate());
     assert!(!head.has_depth_net_fallback());
     let rows: Vec<usize> = (0..b).collect();
-    let rgb_q: Vec<f32> = qv.chunks(3).map(|r| r[0]).collect();
-    let depth_q: Vec<f32> = qv.chunks(3).flat_map(|r| [r[1], r[2]]).collect();
+    let (rgb_q, depth_q) = split_probes(&qv);
     let f = fit(&flat(&e), 64, &flat(&d), 5, &rgb_q, &depth_q, &rows).unwrap();
     head.set_health_fit(&vm, &f).unwrap();
     // Unfitted, the gate never fires.
     let open = head.forward_with_probes(&d, &e, Some(&q)).unwrap();
     assert!(flat(open.gate.as_ref().unwrap()).iter().all(|&m| m < 0.0));
-    // Thresholds at the median score: about half the rows of each sensor gated.
+    // Thresholds at the median score: about half the rows of each sensor
+    // gated; the medians at the smallest score.
     let scores = flat(&head.gate_scores(&d, &e, &q).unwrap());
-    let median = |c: usize| {
+    let sorted = |c: usize| {
         let mut v: Vec<f32> = scores.iter().skip(c).step_by(2).copied().collect();
         v.sort_by(f32::total_cmp);
-        v[b / 2]
+        v
     };
     let blank_e: Vec<f32> = (0..64).map(|i| i as f32 * 0.01).collect();
     let blank_d = vec![0.5f32; 5];
     let gate = GateFit {
-        depth_threshold: median(0),
-        rgb_threshold: median(1),
+        depth_threshold: sorted(0)[b / 2],
+        rgb_threshold: sorted(1)[b / 2],
+        depth_median: sorted(0)[0],
+        rgb_median: sorted(1)[0],
         blank_depth: blank_d.clone(),
         blank_depth_probes: vec![1.0, 0.0],
         blank_embedding: blank_e.clone(),
-        blank_rgb_probes: vec![2.0],
+        blank_rgb_probes: blank_rgb_probes(),
     };
     head.set_gate(&vm, &gate).unwrap();
     let out = head.forward_with_probes(&d, &e, Some(&q)).unwrap();
     let margins = flat(out.gate.as_ref().unwrap());
+    let replaced = rgb_replaced(&margins, &gate);
     let steer = flat(&out.steer);
     let (dv, ev) = (flat(&d), flat(&e));
     let mut gated = [0, 0];
     for i in 0..b {
-        let (gd, ge) = (margins[2 * i] > 0.0, margins[2 * i + 1] > 0.0);
+        let (gd, ge) = (margins[2 * i] > 0.0, replaced[i]);
         gated[0] += usize::from(gd);
         gated[1] += usize::from(ge);
         // The same row with the gate's replacements done by hand: the same steer.
@@ -379,14 +522,21 @@ fn the_health_gate_feeds_a_gated_sensor_exactly_its_blank_input() {
         } else {
             ev[i * 64..(i + 1) * 64].to_vec()
         };
-        let qi = [
-            if ge { 2.0 } else { qv[i * 3] },
-            if gd { 1.0 } else { qv[i * 3 + 1] },
-            if gd { 0.0 } else { qv[i * 3 + 2] },
-        ];
+        let mut qi = if ge {
+            blank_rgb_probes()
+        } else {
+            qv[i * w..i * w + RGB_PROBES].to_vec()
+        };
+        qi.extend(if gd {
+            vec![1.0, 0.0]
+        } else {
+            qv[i * w + RGB_PROBES..(i + 1) * w].to_vec()
+        });
         let t = |v: &[f32], n: usize| Tensor::from_slice(v, (1, n), &Device::Cpu).unwrap();
-        let one = head
-            .forward_with_probes(&t(&di, 5), &t(&ei, 64), Some(&t(&qi, 3)))
+        // Replaced inputs are far out and would gate again; a head without
+        // the gate runs exactly the path the gated head ran.
+        let one = ungated(&cfg, &vm)
+            .forward_with_probes(&t(&di, 5), &t(&ei, 64), Some(&t(&qi, w)))
             .unwrap();
         let s1 = flat(&one.steer)[0];
         assert!(
@@ -400,6 +550,7 @@ fn the_health_gate_feeds_a_gated_sensor_exactly_its_blank_input() {
     // The gate's constants are never trained.
     for name in [
         "health.gate.rgb.threshold",
+        "health.gate.rgb.median",
         "health.gate.depth.blank_features",
     ] {
         assert!(!fusion::is_trained(name), "{name}");
@@ -414,16 +565,33 @@ fn the_health_gate_feeds_a_gated_sensor_exactly_its_blank_input() {
     assert!(h2.set_gate(&vm2, &gate).is_err());
 }
 
+/// A head with `head`'s weights (from `vm`) and no gate.
+fn ungated(cfg: &FusionConfig, vm: &VarMap) -> FusionHead {
+    let plain = FusionConfig {
+        gate_false_alarm: None,
+        gate_fallback: None,
+        ..cfg.clone()
+    };
+    let tensors: std::collections::HashMap<String, Tensor> = vm
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .filter(|(k, _)| !k.starts_with("health.gate."))
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect();
+    let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
+    FusionHead::new(&plain, vb).unwrap()
+}
+
 #[test]
 fn a_gated_rgb_row_steers_by_the_depth_net_and_every_other_row_by_the_head() {
     use fusion_core::models::health::{fit, GateFit};
-    let b = 12;
+    let b = 24;
     let mut rng = Rng::new(11);
     let d = randn(&mut rng, &[b, 5], 1.0);
     let e = randn(&mut rng, &[b, 64], 1.0);
-    let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let qv: Vec<f32> = (0..b * 3).map(|i| (i % 7) as f32 * 0.1).collect();
-    let q = Tensor::from_slice(&qv, (b, 3), &Device::Cpu).unwrap();
+    let (qv, q) = health_probes(&mut rng, b);
     let gated_cfg = |fallback| FusionConfig {
         mode: FusionMode::HealthConditional,
         certainty: true,
@@ -441,22 +609,23 @@ fn a_gated_rgb_row_steers_by_the_depth_net_and_every_other_row_by_the_head() {
     assert!(head.has_depth_net_fallback() && !twin.has_depth_net_fallback());
     let (_, depth_net) = build(5, |vb| DepthNet::new(&DepthNetConfig::default(), vb));
     let rows: Vec<usize> = (0..b).collect();
-    let rgb_q: Vec<f32> = qv.chunks(3).map(|r| r[0]).collect();
-    let depth_q: Vec<f32> = qv.chunks(3).flat_map(|r| [r[1], r[2]]).collect();
+    let (rgb_q, depth_q) = split_probes(&qv);
     let f = fit(&flat(&e), 64, &flat(&d), 5, &rgb_q, &depth_q, &rows).unwrap();
     let scores = flat(&head.gate_scores(&d, &e, &q).unwrap());
-    let median = |c: usize| {
+    let sorted = |c: usize| {
         let mut v: Vec<f32> = scores.iter().skip(c).step_by(2).copied().collect();
         v.sort_by(f32::total_cmp);
-        v[b / 2]
+        v
     };
     let gate = GateFit {
-        depth_threshold: median(0),
-        rgb_threshold: median(1),
+        depth_threshold: sorted(0)[b / 2],
+        rgb_threshold: sorted(1)[b / 2],
+        depth_median: sorted(0)[b / 4],
+        rgb_median: sorted(1)[b / 4],
         blank_depth: vec![0.5; 5],
         blank_depth_probes: vec![1.0, 0.0],
         blank_embedding: vec![0.1; 64],
-        blank_rgb_probes: vec![2.0],
+        blank_rgb_probes: blank_rgb_probes(),
     };
     for (vm, h) in [(&vm, &head), (&vm_h, &twin)] {
         h.set_health_fit(vm, &f).unwrap();
@@ -470,13 +639,17 @@ fn a_gated_rgb_row_steers_by_the_depth_net_and_every_other_row_by_the_head() {
     let out = head.forward_with_probes(&d, &e, Some(&q)).unwrap();
     let own = twin.forward_with_probes(&d, &e, Some(&q)).unwrap();
     let margins = flat(out.gate.as_ref().unwrap());
+    let replaced = rgb_replaced(&margins, &gate);
     let (steer, head_steer) = (flat(&out.steer), flat(&own.steer));
     let depth_steer = flat(&depth_net.control(&d).unwrap());
-    let (mut cases, mut both_gated) = ([0usize; 2], 0);
+    // [RGB replaced, head], and of the rows with both gated: [depth trusted, RGB trusted].
+    let (mut cases, mut double) = ([0usize; 2], [0usize; 2]);
     for i in 0..b {
         let (depth_gated, rgb_gated) = (margins[2 * i] > 0.0, margins[2 * i + 1] > 0.0);
-        both_gated += usize::from(depth_gated && rgb_gated);
-        if rgb_gated {
+        if depth_gated && rgb_gated {
+            double[usize::from(!replaced[i])] += 1;
+        }
+        if replaced[i] {
             cases[0] += 1;
             assert_eq!(steer[i], depth_steer[i], "row {i}: the depth net's steer");
         } else {
@@ -485,7 +658,7 @@ fn a_gated_rgb_row_steers_by_the_depth_net_and_every_other_row_by_the_head() {
         }
     }
     assert!(cases[0] > 0 && cases[1] > 0, "{cases:?}");
-    assert!(both_gated > 0, "no row with both sensors gated");
+    assert!(double[0] > 0 && double[1] > 0, "double failures {double:?}");
     // The fallback's constants are never trained.
     assert!(!fusion::is_trained("health.gate.fallback.fc1.weight"));
 }

@@ -201,12 +201,13 @@ impl HealthModels {
     /// decoder entropy, depth features and fractions, then the head
     /// (Mahalanobis distances, gate, fallback, certainty). `[1, 1]` steer.
     pub fn step(&self, rgb: &Tensor, depth: &Tensor) -> Result<Tensor> {
-        let e = self.seg.encode(rgb)?; // [1, 3, 128, 128] -> [1, 64]
-        let entropy = crate::ops::entropy::mean_entropy(&self.seg.decode(&e)?)?; // [1]
+        // [1, 3, 128, 128] -> [1, 64] and [97] (entropy, appearance statistics)
+        let (e, mut q) = crate::features::bank::rgb_probes(&self.seg, rgb)?;
         let d = self.depth.features(depth)?; // [1, 1, 128, 128] -> [1, 5]
         let map = depth.flatten_all()?.to_vec1::<f32>()?;
-        let [invalid, far] = crate::models::health::depth_probes(&map);
-        let q = Tensor::from_vec(vec![entropy[0], invalid, far], (1, 3), &Device::Cpu)?;
+        q.extend(crate::models::health::depth_probes(&map));
+        let n = q.len();
+        let q = Tensor::from_vec(q, (1, n), &Device::Cpu)?;
         Ok(self.head.forward_with_probes(&d, &e, Some(&q))?.steer)
     }
 }

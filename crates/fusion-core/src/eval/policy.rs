@@ -61,19 +61,16 @@ pub fn steer_frame(
         images.rgb_batch(&[0], &mut rb, &dev)?
     };
     let d = depth.features(&depth_in)?; // [1, 5]
-    let e = seg.embed(&rgb_in)?; // [1, 64], as fusion-train's and evaluate's feature cache
-    let probes = if head.needs_probes() {
+    let (e, probes) = if head.needs_probes() {
         // The health head's probes, as features::bank computes them.
-        let entropy = crate::ops::entropy::mean_entropy(&seg.decode(&e)?)?;
+        let (e, mut q) = crate::features::bank::rgb_probes(seg, &rgb_in)?; // [1, 64], [97]
         let map = depth_in.flatten_all()?.to_vec1::<f32>()?;
-        let [invalid, far] = crate::models::health::depth_probes(&map);
-        Some(Tensor::from_vec(
-            vec![entropy[0], invalid, far],
-            (1, 3),
-            &dev,
-        )?)
+        q.extend(crate::models::health::depth_probes(&map));
+        let n = q.len();
+        (e, Some(Tensor::from_vec(q, (1, n), &dev)?))
     } else {
-        None
+        // [1, 64], as fusion-train's and evaluate's feature cache
+        (seg.embed(&rgb_in)?, None)
     };
     let out = head.forward_with_probes(&d, &e, probes.as_ref())?;
     let raw = f64::from(out.steer.flatten_all()?.to_vec1::<f32>()?[0]);

@@ -481,7 +481,7 @@ pub struct GateRate {
     pub model: String,
     pub failure: String,
     pub samples: usize,
-    /// Fraction of samples whose depth / RGB input the gate replaced.
+    /// Fraction of samples whose depth / RGB gate fired (margin above 0).
     pub depth: f64,
     pub rgb: f64,
 }
@@ -564,8 +564,9 @@ impl Catalogue {
         if !self.gate.is_empty() {
             let _ = writeln!(
                 w,
-                "\n## Health gate\n\nFraction of samples whose depth / RGB input the health gate replaced by the \
-                 blank input (first seed of each gated head; its threshold lets a fraction \
+                "\n## Health gate\n\nFraction of samples whose depth / RGB gate fired (score above its threshold: \
+                 the input is replaced by the blank one, except that with both fired the double-failure rule keeps \
+                 the less anomalous sensor's; first seed of each gated head; its threshold lets a fraction \
                  `gate_false_alarm` of the clean training frames through as false alarms). `none`: \
                  false alarms on the clean {} test set.\n",
                 self.base_weather

@@ -93,8 +93,8 @@ pub struct HeadInputs {
     pub depth: Tensor,
     /// `[B, 64]` seg embedding.
     pub embedding: Tensor,
-    /// `[B, 3]`: seg entropy, depth invalid and far fractions (when the
-    /// bank has probes).
+    /// `[B, RGB_PROBES + 2]`: seg entropy, appearance statistics, depth
+    /// invalid and far fractions (when the bank has probes).
     pub probes: Option<Tensor>,
 }
 
@@ -132,15 +132,15 @@ impl Producers<'_> {
                 buf.extend(im.iter().map(|&v| f32::from(v) / 255.0));
             }
             let x = Tensor::from_slice(&buf, (chunk.len(), 3, side, side), &dev)?;
-            let e = self.seg.embed(&x)?.detach(); // [B, 64], as features::cache
+            let e = if self.probes {
+                let (e, q) = rgb_probes(self.seg, &x)?;
+                out.probes.extend(q);
+                e
+            } else {
+                self.seg.embed(&x)?.detach() // [B, 64], as features::cache
+            };
             out.dim = e.dim(1)?;
             out.values.extend(e.flatten_all()?.to_vec1::<f32>()?);
-            if self.probes {
-                // [B, C, H, W] -> [B]: models::health::mean_entropy's bits in one pass.
-                let logits = self.seg.decode(&e)?.detach();
-                out.probes
-                    .extend(crate::ops::entropy::mean_entropy(&logits)?);
-            }
         }
         out.probe_dim = if self.probes { RGB_PROBES } else { 0 };
         Ok(())
@@ -166,6 +166,35 @@ impl Producers<'_> {
         out.probe_dim = if self.probes { DEPTH_PROBES } else { 0 };
         Ok(())
     }
+}
+
+/// The seg embedding `[B, 64]` of RGB batch `x` (the bits of
+/// [`SegNet::embed`]) and its health probes, `RGB_PROBES` per row,
+/// row-major: the decoder's mean per-pixel entropy, then the encoder's
+/// appearance statistics ([`SegNet::embed_with_appearance`]). The one
+/// definition of the RGB probes, for the bank, the policy server and the
+/// bench.
+pub fn rgb_probes(seg: &SegNet, x: &Tensor) -> Result<(Tensor, Vec<f32>)> {
+    let (e, stats) = seg.embed_with_appearance(x)?;
+    let e = e.detach();
+    let stats = stats.detach();
+    let b = e.dim(0)?;
+    if stats.dims() != [b, RGB_PROBES - 1] {
+        return Err(Error::Compute(format!(
+            "the RGB health probe needs appearance statistics [B, {}] (seg channels 16 and 32 in the first two convs), got {:?}",
+            RGB_PROBES - 1,
+            stats.dims()
+        )));
+    }
+    // [B, C, H, W] -> [B]: models::health::mean_entropy's bits in one pass.
+    let entropy = crate::ops::entropy::mean_entropy(&seg.decode(&e)?.detach())?;
+    let stats = stats.to_vec2::<f32>()?;
+    let mut q = Vec::with_capacity(b * RGB_PROBES);
+    for (h, s) in entropy.iter().zip(&stats) {
+        q.push(*h);
+        q.extend_from_slice(s);
+    }
+    Ok((e, q))
 }
 
 /// Samples per step of the corrupted-image pipeline (bounds memory: the
@@ -307,7 +336,7 @@ impl SensorBank {
         })
     }
 
-    /// The probes of every clean sample: `[n, 1]` RGB, `[n, 2]` depth.
+    /// The probes of every clean sample: `[n, RGB_PROBES]` RGB, `[n, 2]` depth.
     pub fn clean_probes(&self) -> (&[f32], &[f32]) {
         (
             &self.rgb.probes[..self.n * self.rgb.probe_dim],

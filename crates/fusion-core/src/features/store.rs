@@ -7,7 +7,8 @@
 //! ```text
 //! <dataset>/.cache/bank-<key>.safetensors   (or $FUSION_CACHE_DIR/<name>-<hash>-bank-<key>.safetensors)
 //!   depth.values f32 [rows, 5]    rgb.values f32 [rows, 64]
-//!   depth.probes f32 [rows, 2]    rgb.probes f32 [rows, 1]   (only when built with probes)
+//!   depth.probes f32 [rows, 2]    rgb.probes f32 [rows, 97]  (only when built with probes:
+//!                                 entropy, then the seg encoder's appearance statistics)
 //!   metadata fusion.bank.key, fusion.bank.n, fusion.bank.rgb_slots,
 //!            fusion.bank.depth_slots, fusion.bank.crc32.<tensor>
 //! ```
@@ -39,7 +40,7 @@ use crate::error::{Error, Result};
 
 /// Layout version of the bank file; bump it when a corruption's code or
 /// the probes change what a row holds.
-pub const BANK_VERSION: &str = "1";
+pub const BANK_VERSION: &str = "2";
 const KEY_KEY: &str = "fusion.bank.key";
 const KEY_N: &str = "fusion.bank.n";
 const KEY_RGB_SLOTS: &str = "fusion.bank.rgb_slots";

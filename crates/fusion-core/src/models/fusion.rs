@@ -39,11 +39,12 @@
 //! the bounds, and evaluation clamps to [-1, 1].
 //!
 //! - `health-conditional` (issue 13): the conditional head whose conditional
-//!   net also sees the five health signals `h` of [`crate::models::health`]:
-//!   `concat(F, h) (74) -> H -> ReLU -> S -> tanh = C`, control on
+//!   net also sees the six health signals `h` of [`crate::models::health`]:
+//!   `concat(F, h) (75) -> H -> ReLU -> S -> tanh = C`, control on
 //!   `concat(F, C)`. The Mahalanobis distances are computed here from the
-//!   constants `health.{embedding,depth}.{mean,precision}`; the seg entropy and
-//!   the depth fractions come in as *probes* `[B, 3]`; `h` is standardised by
+//!   constants `health.{embedding,appearance,depth}.{mean,precision}`; the seg
+//!   entropy, the seg encoder's appearance statistics (96) and the depth
+//!   fractions come in as *probes* `[B, 99]`; `h` is standardised by
 //!   `health.signals.{mean,std}` and clamped to +-10. All are fitted on the
 //!   clean training split and never trained.
 //!
@@ -175,7 +176,7 @@ pub struct FusionOutput {
     pub multipliers: Option<Tensor>,
     /// `[B, S]` conditional vector C (`conditional`, `health-conditional`).
     pub conditional: Option<Tensor>,
-    /// `[B, 5]` standardised health signals, unclamped (`health-conditional`).
+    /// `[B, 6]` standardised health signals, unclamped (`health-conditional`).
     pub health: Option<Tensor>,
     /// `[B, 1]` predicted log Laplace scale `log b` (`certainty = true`).
     pub log_scale: Option<Tensor>,
@@ -231,6 +232,10 @@ pub const HEALTH_PREFIX: &str = "health";
 struct GateConsts {
     depth_threshold: Tensor,
     rgb_threshold: Tensor,
+    /// The gate scores' medians on the clean training rows (the
+    /// double-failure rule's scale, `health::normalised_margin`).
+    depth_median: Tensor,
+    rgb_median: Tensor,
     blank_depth: Tensor,
     blank_depth_probes: Tensor,
     blank_embedding: Tensor,
@@ -277,6 +282,8 @@ impl GateConsts {
         Ok(Self {
             depth_threshold: d.get_with_hints(1, "threshold", never)?,
             rgb_threshold: r.get_with_hints(1, "threshold", never)?,
+            depth_median: d.get_with_hints(1, "median", Init::Const(0.0))?,
+            rgb_median: r.get_with_hints(1, "median", Init::Const(0.0))?,
             blank_depth: d.get_with_hints(depth_dim, "blank_features", Init::Const(0.0))?,
             blank_depth_probes: d.get_with_hints(
                 health::DEPTH_PROBES,
@@ -310,6 +317,8 @@ fn replace_rows(mask: &Tensor, row: &Tensor, x: &Tensor) -> Result<Tensor> {
 struct HealthConsts {
     emb_mean: Tensor,
     emb_precision: Tensor,
+    app_mean: Tensor,
+    app_precision: Tensor,
     depth_mean: Tensor,
     depth_precision: Tensor,
     signal_mean: Tensor,
@@ -321,6 +330,7 @@ impl HealthConsts {
     fn new(cfg: &FusionConfig, vb: VarBuilder) -> Result<Self> {
         let (depth_dim, embedding_dim) = (cfg.depth_dim, cfg.embedding_dim);
         let e = vb.pp("embedding");
+        let a = vb.pp("appearance");
         let d = vb.pp("depth");
         let s = vb.pp("signals");
         let n = health::N_SIGNALS;
@@ -345,6 +355,12 @@ impl HealthConsts {
                 "precision",
                 Init::Const(0.0),
             )?,
+            app_mean: a.get_with_hints(health::APPEARANCE_DIM, "mean", Init::Const(0.0))?,
+            app_precision: a.get_with_hints(
+                (health::APPEARANCE_DIM, health::APPEARANCE_DIM),
+                "precision",
+                Init::Const(0.0),
+            )?,
             depth_mean: d.get_with_hints(depth_dim, "mean", Init::Const(0.0))?,
             depth_precision: d.get_with_hints(
                 (depth_dim, depth_dim),
@@ -356,51 +372,84 @@ impl HealthConsts {
         })
     }
 
-    /// `[B, 5]` standardised health signals of raw inputs `d`, `e` and
-    /// probes `q` `[B, 3]` (entropy, invalid, far); the conditional net sees
-    /// them clamped to +-`CLIP`, evaluation's detection scores unclamped.
+    /// `[B, 6]` standardised health signals of raw inputs `d`, `e` and
+    /// probes `q` `[B, RGB_PROBES + 2]` (entropy, appearance statistics,
+    /// invalid, far); the conditional net sees them clamped to +-`CLIP`,
+    /// evaluation's detection scores unclamped.
     fn signals(&self, d: &Tensor, e: &Tensor, q: &Tensor) -> Result<Tensor> {
         let (de, dd) = (e.dim(1)? as f64, d.dim(1)? as f64);
+        let na = health::APPEARANCE_DIM;
+        let want = health::RGB_PROBES + health::DEPTH_PROBES;
+        if q.dim(1)? != want {
+            bail!(
+                "fusion head: expected probes [B, {want}], got {:?}",
+                q.dims()
+            )
+        }
+        let a = q.narrow(1, 1, na)?; // [B, 96]
         let de_sq = health::distance_sq_tensor(e, &self.emb_mean, &self.emb_precision)?.relu()?;
+        let da_sq = health::distance_sq_tensor(&a, &self.app_mean, &self.app_precision)?.relu()?;
         let dd_sq =
             health::distance_sq_tensor(d, &self.depth_mean, &self.depth_precision)?.relu()?;
         let le = ((de_sq / de)? + 1.0)?.log()?; // [B, 1]
+        let la = ((da_sq / na as f64)? + 1.0)?.log()?; // [B, 1]
         let ld = ((dd_sq / dd)? + 1.0)?.log()?; // [B, 1]
-        let raw = Tensor::cat(&[&le, &q.narrow(1, 0, 1)?, &ld, &q.narrow(1, 1, 2)?], 1)?; // [B, 5]
+        let q_depth = q.narrow(1, health::RGB_PROBES, health::DEPTH_PROBES)?;
+        let raw = Tensor::cat(&[&le, &q.narrow(1, 0, 1)?, &la, &ld, &q_depth], 1)?; // [B, 6]
         raw.broadcast_sub(&self.signal_mean)?
             .broadcast_div(&self.signal_std)
     }
 
     /// `[B, 2]` gate scores, columns (depth, RGB): the largest standardised
     /// signal of each sensor (depth: its Mahalanobis distance, invalid and
-    /// far fractions; RGB: its Mahalanobis distance and the seg entropy).
+    /// far fractions; RGB: its Mahalanobis distance, the seg entropy and the
+    /// appearance distance).
     fn gate_scores(&self, d: &Tensor, e: &Tensor, q: &Tensor) -> Result<Tensor> {
-        let h = self.signals(d, e, q)?; // [B, 5]
-        let rgb = h.narrow(1, 0, 2)?.max_keepdim(1)?; // [B, 1]
-        let depth = h.narrow(1, 2, 3)?.max_keepdim(1)?; // [B, 1]
+        let h = self.signals(d, e, q)?; // [B, 6]
+        let nr = health::RGB_SIGNALS;
+        let rgb = h.narrow(1, 0, nr)?.max_keepdim(1)?; // [B, 1]
+        let depth = h.narrow(1, nr, health::N_SIGNALS - nr)?.max_keepdim(1)?; // [B, 1]
         Tensor::cat(&[&depth, &rgb], 1)
     }
 
-    /// The gated inputs `(d, e, q)` and the gate margins `[B, 2]`: a sensor
-    /// whose score exceeds its threshold gets the blank input (features and
-    /// probes) instead of its own, exactly what blank-failure training showed.
+    /// The gated inputs `(d, e, q)`, the gate margins `[B, 2]` and which
+    /// frames' RGB is replaced (u8 `[B, 1]`): a sensor whose score exceeds
+    /// its threshold gets the blank input (features and probes) instead of
+    /// its own, exactly what blank-failure training showed. With both
+    /// sensors over their thresholds, the double-failure rule
+    /// (`health::trust_rgb_in_double_failure` on `health::normalised_margin`)
+    /// keeps the RGB input when it is the less anomalous of the two.
     fn apply_gate(
         &self,
         g: &GateConsts,
         d: &Tensor,
         e: &Tensor,
         q: &Tensor,
-    ) -> Result<(Tensor, Tensor, Tensor, Tensor)> {
+    ) -> Result<(Tensor, Tensor, Tensor, Tensor, Tensor)> {
         let thresholds = Tensor::cat(&[&g.depth_threshold, &g.rgb_threshold], 0)?; // [2]
+        let medians = Tensor::cat(&[&g.depth_median, &g.rgb_median], 0)?; // [2]
+        let spread = (&thresholds - &medians)?.maximum(health::SPREAD_FLOOR)?; // [2]
         let margin = self.gate_scores(d, e, q)?.broadcast_sub(&thresholds)?; // [B, 2]
+        let normalised = margin.broadcast_div(&spread)?; // [B, 2]
         let failed_d = margin.narrow(1, 0, 1)?.gt(0f32)?; // u8 [B, 1]
         let failed_e = margin.narrow(1, 1, 1)?.gt(0f32)?;
+        let rgb_less = normalised
+            .narrow(1, 1, 1)?
+            .lt(&normalised.narrow(1, 0, 1)?)?; // u8 [B, 1]
+                                                // Trusted: both gated and RGB the less anomalous.
+        let trust_rgb = (&failed_d * &rgb_less)?;
+        let replace_e = failed_e.gt(&trust_rgb)?; // failed and not trusted
+        let np = health::RGB_PROBES;
         let d = replace_rows(&failed_d, &g.blank_depth, d)?;
-        let e = replace_rows(&failed_e, &g.blank_embedding, e)?;
-        let q_rgb = replace_rows(&failed_e, &g.blank_rgb_probes, &q.narrow(1, 0, 1)?)?;
-        let q_depth = replace_rows(&failed_d, &g.blank_depth_probes, &q.narrow(1, 1, 2)?)?;
-        let q = Tensor::cat(&[&q_rgb, &q_depth], 1)?; // [B, 3]
-        Ok((d, e, q, margin))
+        let e = replace_rows(&replace_e, &g.blank_embedding, e)?;
+        let q_rgb = replace_rows(&replace_e, &g.blank_rgb_probes, &q.narrow(1, 0, np)?)?;
+        let q_depth = replace_rows(
+            &failed_d,
+            &g.blank_depth_probes,
+            &q.narrow(1, np, health::DEPTH_PROBES)?,
+        )?;
+        let q = Tensor::cat(&[&q_rgb, &q_depth], 1)?; // [B, RGB_PROBES + 2]
+        Ok((d, e, q, margin, replace_e))
     }
 }
 
@@ -612,12 +661,19 @@ impl FusionHead {
             .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
         let n = health::N_SIGNALS;
         let (de, dd) = (self.embedding_dim, self.depth_dim);
-        let parts: [(&str, &[f32], Vec<usize>); 6] = [
+        let na = health::APPEARANCE_DIM;
+        let parts: [(&str, &[f32], Vec<usize>); 8] = [
             ("embedding.mean", &fit.embedding.mean, vec![de]),
             (
                 "embedding.precision",
                 &fit.embedding.precision,
                 vec![de, de],
+            ),
+            ("appearance.mean", &fit.appearance.mean, vec![na]),
+            (
+                "appearance.precision",
+                &fit.appearance.precision,
+                vec![na, na],
             ),
             ("depth.mean", &fit.depth.mean, vec![dd]),
             ("depth.precision", &fit.depth.precision, vec![dd, dd]),
@@ -643,9 +699,11 @@ impl FusionHead {
             .data()
             .lock()
             .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
-        let parts: [(&str, &[f32]); 6] = [
+        let parts: [(&str, &[f32]); 8] = [
             ("depth.threshold", &[fit.depth_threshold]),
             ("rgb.threshold", &[fit.rgb_threshold]),
+            ("depth.median", &[fit.depth_median]),
+            ("rgb.median", &[fit.rgb_median]),
             ("depth.blank_features", &fit.blank_depth),
             ("depth.blank_probes", &fit.blank_depth_probes),
             ("rgb.blank_embedding", &fit.blank_embedding),
@@ -717,7 +775,7 @@ impl FusionHead {
     }
 
     /// A health head's `[B, 2]` gate scores (depth, RGB) of raw inputs and
-    /// probes `[B, 3]`, before any gating (fusion-train fits the thresholds
+    /// probes `[B, 99]`, before any gating (fusion-train fits the thresholds
     /// on them).
     pub fn gate_scores(
         &self,
@@ -751,8 +809,9 @@ impl FusionHead {
         self.forward_with_probes(depth, embedding, None)
     }
 
-    /// Steering plus every auxiliary output; `probes` `[B, 3]` (seg
-    /// entropy, depth invalid and far fractions) are needed by a
+    /// Steering plus every auxiliary output; `probes` `[B, 99]` (seg
+    /// entropy, appearance statistics, depth invalid and far fractions;
+    /// `features::bank::rgb_probes`) are needed by a
     /// `health-conditional` head and ignored by the others.
     pub fn forward_with_probes(
         &self,
@@ -795,15 +854,16 @@ impl FusionHead {
         // The health gate first: a gated sensor's raw input becomes the
         // blank one, and everything below sees only that.
         let gated;
-        let (depth, embedding, probes, gate) = match (&self.head, probes) {
+        let (depth, embedding, probes, gate, rgb_replaced) = match (&self.head, probes) {
             (Head::HealthConditional { consts, .. }, Some(q)) => match &consts.gate {
                 Some(g) => {
                     gated = consts.apply_gate(g, depth, embedding, q)?;
-                    (&gated.0, &gated.1, Some(&gated.2), Some(gated.3.clone()))
+                    let (d, e, q, margin, replaced) = &gated;
+                    (d, e, Some(q), Some(margin.clone()), Some(replaced))
                 }
-                None => (depth, embedding, probes, None),
+                None => (depth, embedding, probes, None, None),
             },
-            _ => (depth, embedding, probes, None),
+            _ => (depth, embedding, probes, None, None),
         };
         let (raw_depth, raw_embedding) = (depth, embedding);
         let (depth, embedding) = match &self.standardise {
@@ -832,10 +892,10 @@ impl FusionHead {
                 let Some(q) = probes else {
                     bail!("fusion head: a health-conditional head needs the producers' probes")
                 };
-                let h = consts.signals(raw_depth, raw_embedding, q)?; // [B, 5]
+                let h = consts.signals(raw_depth, raw_embedding, q)?; // [B, 6]
                 let f = Tensor::cat(&[depth, embedding], 1)?; // [B, 69]
                 let hc = h.clamp(-health::CLIP, health::CLIP)?;
-                let fh = Tensor::cat(&[&f, &hc], 1)?; // [B, 74]
+                let fh = Tensor::cat(&[&f, &hc], 1)?; // [B, 75]
                 let c = conditional_vector(fc1, fc2, *activation, &fh)?; // [B, S]
                 let x = Tensor::cat(&[&f, &c], 1)?; // -> [B, 69 + S]
                 conditional = Some(c);
@@ -871,14 +931,14 @@ impl FusionHead {
             }
         };
         let mut steer = self.control.forward(&x)?; // -> [B, 1]
-        if let (Some(fallback), Some(margin)) = (self.fallback(), &gate) {
-            // A frame whose RGB is gated steers by the depth net's control on
-            // its own depth features, even when its depth is gated too (the
-            // head would then see two blank inputs: a constant that ignores
-            // the road). A frame with only its depth gated keeps the head's
-            // output (there is no RGB-only model besides the head).
-            let rgb_gated = margin.narrow(1, 1, 1)?.gt(0f32)?; // u8 [B, 1]
-
+        if let (Some(fallback), Some(rgb_gated)) = (self.fallback(), rgb_replaced) {
+            // A frame whose RGB is replaced steers by the depth net's control
+            // on its own depth features, also when its depth is gated too and
+            // the double-failure rule found depth the less anomalous sensor
+            // (the head would then see two blank inputs: a constant that
+            // ignores the road). A frame with only its depth gated, or both
+            // gated and RGB the less anomalous, keeps the head's output on
+            // its RGB path (there is no RGB-only model besides the head).
             // The raw depth features, not the gate's blank replacement.
             let depth_net = fallback.forward(ungated_depth)?; // [B, 5] -> [B, 1]
             steer = rgb_gated.where_cond(&depth_net, &steer)?;

@@ -3,12 +3,13 @@
 //! label (issue 13). They are fitted on the clean training split of
 //! fusion-train only and stored in the head's file (docs/weights.md).
 //!
-//! Five signals, in this order ([`SIGNALS`]):
+//! Six signals, in this order ([`SIGNALS`]):
 //!
 //! | signal | from | raw value |
 //! |---|---|---|
 //! | `rgb_mahalanobis` | seg embedding `e` [64] | `ln(1 + D^2 / 64)`, `D^2 = (e - mu)^T P (e - mu)` |
 //! | `seg_entropy` | seg decoder logits | mean per-pixel entropy of the class softmax (nats) |
+//! | `rgb_appearance` | seg encoder conv1, conv2 activations `a` [96] | `ln(1 + D^2 / 96)` of their per-channel spatial means and stds |
 //! | `depth_mahalanobis` | depth features `d` [5] | `ln(1 + D^2 / 5)` |
 //! | `depth_invalid` | depth map | fraction of pixels at 0 (no return; nothing lies at 0 m) |
 //! | `depth_far` | depth map | fraction of pixels at the far plane (>= 1, i.e. the clip) |
@@ -25,27 +26,41 @@
 //! divide by zero) and clamped to `[-CLIP, CLIP]`, so that a far-out value
 //! saturates the conditional network rather than dominating it.
 //!
-//! The producer-side *probes* (entropy, invalid and far fractions) need the
-//! images or the decoder, so they are cached beside the features
-//! ([`crate::features::bank`]); the Mahalanobis distances are computed by the
-//! head itself from its stored `mu` and `P`.
+//! `rgb_appearance` follows Lee et al. (NeurIPS 2018, "A simple unified
+//! framework for detecting out-of-distribution samples"): a Gaussian on the
+//! frozen network's intermediate feature statistics. The first two encoder
+//! convs respond to lighting, contrast and colour, what a new weather
+//! changes and the 64-d embedding, trained for semantics, may discard
+//! ([`crate::models::SegNet::embed_with_appearance`]).
+//!
+//! The producer-side *probes* (entropy, appearance statistics, invalid and
+//! far fractions) need the images or the decoder, so they are cached beside
+//! the features ([`crate::features::bank`]); the Mahalanobis distances are
+//! computed by the head itself from its stored `mu` and `P`.
 
 use candle_core::{Tensor, D};
 
 use crate::error::{Error, Result};
 
 /// Names of the health signals, in the order of the head's health vector.
-pub const SIGNALS: [&str; 5] = [
+pub const SIGNALS: [&str; 6] = [
     "rgb_mahalanobis",
     "seg_entropy",
+    "rgb_appearance",
     "depth_mahalanobis",
     "depth_invalid",
     "depth_far",
 ];
 /// Number of health signals.
 pub const N_SIGNALS: usize = SIGNALS.len();
-/// Probes of an RGB row: the seg decoder's mean per-pixel entropy.
-pub const RGB_PROBES: usize = 1;
+/// The RGB signals come first in [`SIGNALS`], then the depth signals.
+pub const RGB_SIGNALS: usize = 3;
+/// Size of the appearance statistics: per-channel mean and std of the seg
+/// encoder's conv1 (16 channels) and conv2 (32).
+pub const APPEARANCE_DIM: usize = 2 * (16 + 32);
+/// Probes of an RGB row: the seg decoder's mean per-pixel entropy, then the
+/// appearance statistics.
+pub const RGB_PROBES: usize = 1 + APPEARANCE_DIM;
 /// Probes of a depth row: invalid fraction, far-plane fraction.
 pub const DEPTH_PROBES: usize = 2;
 /// Covariance shrinkage towards `tr(C)/d * I`.
@@ -246,17 +261,20 @@ pub fn signal_stats(raw: &[f64]) -> SignalStats {
     }
 }
 
-/// Everything a health head stores: both sensors' feature distributions and
-/// the signals' standardisation.
+/// Everything a health head stores: the feature distributions of both
+/// sensors and of the RGB appearance statistics, and the signals'
+/// standardisation.
 #[derive(Debug, Clone, PartialEq)]
 pub struct HealthFit {
     pub embedding: Gaussian,
+    pub appearance: Gaussian,
     pub depth: Gaussian,
     pub signals: SignalStats,
 }
 
 /// Fits [`HealthFit`] on the clean rows `rows`: features `emb` `[n, de]`,
-/// `depth` `[n, dd]`, probes `rgb_probes` `[n, 1]`, `depth_probes` `[n, 2]`.
+/// `depth` `[n, dd]`, probes `rgb_probes` `[n, RGB_PROBES]` (entropy, then
+/// the appearance statistics), `depth_probes` `[n, 2]`.
 pub fn fit(
     emb: &[f32],
     de: usize,
@@ -268,10 +286,16 @@ pub fn fit(
 ) -> Result<HealthFit> {
     let embedding = fit_gaussian(emb, de, rows)?;
     let depth_g = fit_gaussian(depth, dd, rows)?;
+    let stats: Vec<f32> = rgb_probes
+        .chunks_exact(RGB_PROBES)
+        .flat_map(|q| q[1..].iter().copied())
+        .collect();
+    let appearance = fit_gaussian(&stats, APPEARANCE_DIM, rows)?;
     let mut raw = Vec::with_capacity(rows.len() * N_SIGNALS);
     for &i in rows {
         raw.extend(raw_signals(
             &embedding,
+            &appearance,
             &depth_g,
             &emb[i * de..(i + 1) * de],
             &depth[i * dd..(i + 1) * dd],
@@ -281,14 +305,16 @@ pub fn fit(
     }
     Ok(HealthFit {
         embedding,
+        appearance,
         depth: depth_g,
         signals: signal_stats(&raw),
     })
 }
 
-/// The five raw signals of one (depth row, RGB row) pair.
+/// The raw signals of one (depth row, RGB row) pair.
 pub fn raw_signals(
     emb_g: &Gaussian,
+    appearance_g: &Gaussian,
     depth_g: &Gaussian,
     emb: &[f32],
     depth: &[f32],
@@ -298,6 +324,7 @@ pub fn raw_signals(
     [
         log_distance(emb_g.distance_sq(emb), emb_g.dim),
         f64::from(rgb_probes[0]),
+        log_distance(appearance_g.distance_sq(&rgb_probes[1..]), appearance_g.dim),
         log_distance(depth_g.distance_sq(depth), depth_g.dim),
         f64::from(depth_probes[0]),
         f64::from(depth_probes[1]),
@@ -305,12 +332,15 @@ pub fn raw_signals(
 }
 
 /// A health gate's constants (docs/models.md, "The health gate"): per
-/// sensor the threshold on its gate score and the blank input that
-/// replaces a gated one.
+/// sensor the threshold on its gate score, the median of that score on the
+/// clean training rows (the scale of [`normalised_margin`]) and the blank
+/// input that replaces a gated one.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GateFit {
     pub depth_threshold: f32,
     pub rgb_threshold: f32,
+    pub depth_median: f32,
+    pub rgb_median: f32,
     pub blank_depth: Vec<f32>,
     pub blank_depth_probes: Vec<f32>,
     pub blank_embedding: Vec<f32>,
@@ -332,6 +362,41 @@ pub fn gate_threshold(scores: &[f32], false_alarm: f64) -> f32 {
     let above_nan = allowed.saturating_sub(scores.len() - s.len());
     let k = s.len().saturating_sub(above_nan + 1);
     s[k]
+}
+
+/// The median of the finite `scores` (the mean of the two middle ones for
+/// an even count); 0 when there are none.
+pub fn median(scores: &[f32]) -> f32 {
+    let mut s: Vec<f32> = scores.iter().copied().filter(|v| v.is_finite()).collect();
+    if s.is_empty() {
+        return 0.0;
+    }
+    s.sort_by(f32::total_cmp);
+    let m = s.len() / 2;
+    if s.len() % 2 == 1 {
+        s[m]
+    } else {
+        (s[m - 1] + s[m]) / 2.0
+    }
+}
+
+/// Smallest `threshold - median` a margin is divided by.
+pub const SPREAD_FLOOR: f32 = 1e-3;
+
+/// How far out a gate score is relative to its sensor's own clean training
+/// distribution: `(score - threshold) / (threshold - median)`, 0 at the
+/// threshold, 1 when the score lies as far above the threshold as the
+/// threshold lies above the clean median. The double-failure rule compares
+/// it across sensors, whose scores have different spreads.
+pub fn normalised_margin(score: f32, threshold: f32, median: f32) -> f32 {
+    (score - threshold) / (threshold - median).max(SPREAD_FLOOR)
+}
+
+/// The double-failure rule: with both sensors gated, RGB is trusted (the
+/// head runs on it with depth blanked) when its normalised margin is the
+/// smaller; otherwise, ties included, the depth net steers.
+pub fn trust_rgb_in_double_failure(depth_margin: f32, rgb_margin: f32) -> bool {
+    rgb_margin < depth_margin
 }
 
 #[cfg(test)]
@@ -410,6 +475,25 @@ mod tests {
     }
 
     #[test]
+    fn the_double_failure_rule_trusts_the_less_anomalous_sensor() {
+        // Depth: threshold 3, clean median 1 (spread 2); RGB: 5 and 4 (spread 1).
+        let depth = normalised_margin(7.0, 3.0, 1.0); // (7 - 3) / 2
+        let rgb = normalised_margin(6.0, 5.0, 4.0); // (6 - 5) / 1
+        assert_eq!((depth, rgb), (2.0, 1.0));
+        assert!(trust_rgb_in_double_failure(depth, rgb));
+        // Raw margins would say the opposite (4 against 1): the scale matters.
+        let rgb = normalised_margin(8.0, 5.0, 4.0); // 3
+        assert!(!trust_rgb_in_double_failure(depth, rgb));
+        // A tie goes to the depth net.
+        assert!(!trust_rgb_in_double_failure(2.0, 2.0));
+        // A threshold at the median is divided by the floor, not by 0.
+        assert_eq!(normalised_margin(1.0, 1.0, 1.0), 0.0);
+        assert!(normalised_margin(1.5, 1.0, 1.0).is_finite());
+        assert_eq!(median(&[3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(&[4.0, 1.0, 2.0, 3.0, f32::NAN]), 2.5);
+    }
+
+    #[test]
     fn depth_probes_count_zeros_and_the_far_plane() {
         assert_eq!(depth_probes(&[0.0, 0.5, 1.0, 1.0]), [0.25, 0.5]);
     }
@@ -417,11 +501,11 @@ mod tests {
     #[test]
     fn signal_stats_floor_the_std_of_a_constant_signal() {
         let raw: Vec<f64> = (0..4)
-            .flat_map(|i| [i as f64, 1.0, 2.0, 0.0, 0.3])
+            .flat_map(|i| [i as f64, 1.0, 0.5, 2.0, 0.0, 0.3])
             .collect();
         let s = signal_stats(&raw);
         assert_eq!(s.mean[0], 1.5);
         assert!((s.std[0] - 1.25f32.sqrt()).abs() < 1e-6);
-        assert_eq!(s.std[3], STD_FLOOR as f32);
+        assert_eq!(s.std[4], STD_FLOOR as f32);
     }
 }

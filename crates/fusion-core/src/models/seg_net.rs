@@ -42,6 +42,8 @@ use crate::ops::{
 pub(crate) const KERNEL: usize = 4;
 pub(crate) const STRIDE: usize = 2;
 pub(crate) const PADDING: usize = 1;
+/// Encoder convs whose activation statistics [`SegNet::embed_with_appearance`] returns.
+pub const APPEARANCE_LAYERS: usize = 2;
 
 /// Sizes of the segmentation net; the defaults are the paper's (docs/models.md).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -243,12 +245,51 @@ impl SegNet {
         Tensor::cat(&rows, 0) // [B, 64]
     }
 
+    /// [`SegNet::embed`] (the same bits) plus the *appearance statistics*
+    /// of the first [`APPEARANCE_LAYERS`] convs: per channel the spatial mean
+    /// and standard deviation of its activation (after ReLU), `[B, 2 * (c1 +
+    /// c2)]` (96 with the paper's channels), ordered conv1 means, conv1 stds,
+    /// conv2 means, conv2 stds. The early layers respond to lighting,
+    /// contrast and colour, which the 64-d embedding, trained for semantics,
+    /// may discard (the RGB health probe of `models::health`, after Lee et
+    /// al. 2018).
+    pub fn embed_with_appearance(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        let mut stats = Vec::with_capacity(2 * APPEARANCE_LAYERS);
+        let flat = self.encoder_convs_with(x, |i, h| {
+            if i < APPEARANCE_LAYERS {
+                let h = h.flatten_from(2)?; // [B, c, s*s]
+                let mean = h.mean_keepdim(2)?; // [B, c, 1]
+                let std = h.broadcast_sub(&mean)?.sqr()?.mean(2)?.sqrt()?; // [B, c]
+                stats.push(mean.squeeze(2)?);
+                stats.push(std);
+            }
+            Ok(())
+        })?;
+        if stats.len() != 2 * APPEARANCE_LAYERS {
+            bail!("seg net: the appearance statistics need {APPEARANCE_LAYERS} encoder convs")
+        }
+        let rows = (0..flat.dim(0)?)
+            .map(|i| self.enc_fc.forward(&flat.narrow(0, i, 1)?))
+            .collect::<Result<Vec<_>>>()?;
+        Ok((Tensor::cat(&rows, 0)?, Tensor::cat(&stats, 1)?))
+    }
+
     /// The encoder's convolutions, flattened: `[B, 3, 128, 128] -> [B, 8192]`.
     fn encoder_convs(&self, x: &Tensor) -> Result<Tensor> {
+        self.encoder_convs_with(x, |_, _| Ok(()))
+    }
+
+    /// [`SegNet::encoder_convs`], handing each conv's output to `visit`.
+    fn encoder_convs_with(
+        &self,
+        x: &Tensor,
+        mut visit: impl FnMut(usize, &Tensor) -> Result<()>,
+    ) -> Result<Tensor> {
         self.check_input(x)?;
         let mut x = x.clone();
         for i in 0..self.convs.len() {
             x = self.conv(i, &x)?; // [B, c, s, s] -> [B, 2c, s/2, s/2]
+            visit(i, &x)?;
         }
         x.flatten_from(1) // [B, 128, 8, 8] -> [B, 8192]
     }

@@ -348,6 +348,8 @@ fn fit_gate(
     let fit = crate::models::health::GateFit {
         depth_threshold: crate::models::health::gate_threshold(&column(0), fa),
         rgb_threshold: crate::models::health::gate_threshold(&column(1), fa),
+        depth_median: crate::models::health::median(&column(0)),
+        rgb_median: crate::models::health::median(&column(1)),
         blank_depth: bank.depth.row(n).to_vec(),
         blank_depth_probes: bank.depth.probe(n).to_vec(),
         blank_embedding: bank.rgb.row(n).to_vec(),
@@ -391,9 +393,11 @@ fn fit_gate(
         ));
     }
     Ok(format!(
-        "health gate at false-alarm budget {fa}: thresholds depth {:.3}, RGB {:.3}; fires on training rows: {}",
+        "health gate at false-alarm budget {fa}: thresholds depth {:.3}, RGB {:.3} (clean medians {:.3}, {:.3}); fires on training rows: {}",
         fit.depth_threshold,
         fit.rgb_threshold,
+        fit.depth_median,
+        fit.rgb_median,
         rates.join(", ")
     ))
 }
