@@ -52,8 +52,8 @@ pub fn steer_frame(
 
 /// What the producers make of one sensor's input: the depth features, or
 /// the seg embedding; plus that sensor's health probes when the head reads
-/// them (the seg decoder's mean entropy; the depth map's invalid and far
-/// fractions).
+/// them (the seg decoder's mean entropy and the encoder's appearance
+/// statistics; the depth map's invalid and far fractions).
 #[derive(Clone)]
 struct SensorOutput {
     features: Tensor,
@@ -131,14 +131,13 @@ impl<'a> FrameSteerer<'a> {
         } else {
             images.rgb_batch(&[0], &mut self.rgb_buf, &dev)?
         };
-        // [1, 64], as fusion-train's and evaluate's feature cache.
-        let features = self.seg.embed(&input)?;
-        let probes = if self.head.needs_probes() {
-            Some(crate::ops::entropy::mean_entropy(
-                &self.seg.decode(&features)?,
-            )?)
+        let (features, probes) = if self.head.needs_probes() {
+            // The entropy and appearance probes, as features::bank computes them.
+            let (e, q) = crate::features::bank::rgb_probes(self.seg, &input)?; // [1, 64], [RGB_PROBES]
+            (e, Some(q))
         } else {
-            None
+            // [1, 64], as fusion-train's and evaluate's feature cache.
+            (self.seg.embed(&input)?, None)
         };
         let out = SensorOutput { features, probes };
         if self.blank.rgb {
@@ -152,11 +151,11 @@ impl<'a> FrameSteerer<'a> {
         let d = self.depth_output(images)?;
         let e = self.rgb_output(images)?;
         let probes = match (&e.probes, &d.probes) {
-            (Some(entropy), Some(depth)) => Some(Tensor::from_vec(
-                vec![entropy[0], depth[0], depth[1]],
-                (1, 3),
-                &Device::Cpu,
-            )?),
+            (Some(rgb), Some(depth)) => {
+                let q: Vec<f32> = rgb.iter().chain(depth).copied().collect();
+                let n = q.len();
+                Some(Tensor::from_vec(q, (1, n), &Device::Cpu)?)
+            }
             _ => None,
         };
         let out = self

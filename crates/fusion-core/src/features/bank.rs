@@ -93,8 +93,8 @@ pub struct HeadInputs {
     pub depth: Tensor,
     /// `[B, 64]` seg embedding.
     pub embedding: Tensor,
-    /// `[B, 3]`: seg entropy, depth invalid and far fractions (when the
-    /// bank has probes).
+    /// `[B, RGB_PROBES + 2]`: seg entropy, appearance statistics, depth
+    /// invalid and far fractions (when the bank has probes).
     pub probes: Option<Tensor>,
 }
 
@@ -132,43 +132,18 @@ impl Producers<'_> {
                 buf.extend(im.iter().map(|&v| f32::from(v) / 255.0));
             }
             let x = Tensor::from_slice(&buf, (chunk.len(), 3, side, side), &dev)?;
-            let e = self.seg.embed(&x)?.detach(); // [B, 64], as features::cache
+            let e = if self.probes {
+                let (e, q) = rgb_probes(self.seg, &x)?;
+                out.probes.extend(q);
+                e
+            } else {
+                self.seg.embed(&x)?.detach() // [B, 64], as features::cache
+            };
             out.dim = e.dim(1)?;
             out.values.extend(e.flatten_all()?.to_vec1::<f32>()?);
-            if self.probes {
-                out.probes.extend(self.rgb_probes_of(&e)?);
-            }
         }
         out.probe_dim = if self.probes { RGB_PROBES } else { 0 };
         Ok(())
-    }
-
-    /// The seg entropy probe of a batch of embeddings `e` `[B, 64]`:
-    /// `[B, C, H, W]` logits -> `[B]`, models::health::mean_entropy's bits
-    /// in one pass.
-    fn rgb_probes_of(&self, e: &Tensor) -> Result<Vec<f32>> {
-        let logits = self.seg.decode(e)?.detach();
-        Ok(crate::ops::entropy::mean_entropy(&logits)?)
-    }
-
-    /// The RGB probes of `rows`' embeddings, in the batches [`Self::rgb_rows`]
-    /// encodes them in (`ranges`), so each row gets the bits it would have
-    /// had if its probe had been computed with its embedding.
-    fn rgb_probes_of_rows(
-        &self,
-        rows: &SensorRows,
-        ranges: &[std::ops::Range<usize>],
-    ) -> Result<Vec<f32>> {
-        let mut probes = Vec::with_capacity(rows.len() * RGB_PROBES);
-        for r in ranges {
-            for start in (r.start..r.end).step_by(self.batch.max(1)) {
-                let end = (start + self.batch.max(1)).min(r.end);
-                let v = &rows.values[start * rows.dim..end * rows.dim];
-                let e = Tensor::from_slice(v, (end - start, rows.dim), &Device::Cpu)?;
-                probes.extend(self.rgb_probes_of(&e)?);
-            }
-        }
-        Ok(probes)
     }
 
     /// Depth rows of `maps` (scaled, already corrupted).
@@ -193,6 +168,35 @@ impl Producers<'_> {
     }
 }
 
+/// The seg embedding `[B, 64]` of RGB batch `x` (the bits of
+/// [`SegNet::embed`]) and its health probes, `RGB_PROBES` per row,
+/// row-major: the decoder's mean per-pixel entropy, then the encoder's
+/// appearance statistics ([`SegNet::embed_with_appearance`]). The one
+/// definition of the RGB probes, for the bank, the policy server and the
+/// bench.
+pub fn rgb_probes(seg: &SegNet, x: &Tensor) -> Result<(Tensor, Vec<f32>)> {
+    let (e, stats) = seg.embed_with_appearance(x)?;
+    let e = e.detach();
+    let stats = stats.detach();
+    let b = e.dim(0)?;
+    if stats.dims() != [b, RGB_PROBES - 1] {
+        return Err(Error::Compute(format!(
+            "the RGB health probe needs appearance statistics [B, {}] (seg channels 16 and 32 in the first two convs), got {:?}",
+            RGB_PROBES - 1,
+            stats.dims()
+        )));
+    }
+    // [B, C, H, W] -> [B]: models::health::mean_entropy's bits in one pass.
+    let entropy = crate::ops::entropy::mean_entropy(&seg.decode(&e)?.detach())?;
+    let stats = stats.to_vec2::<f32>()?;
+    let mut q = Vec::with_capacity(b * RGB_PROBES);
+    for (h, s) in entropy.iter().zip(&stats) {
+        q.push(*h);
+        q.extend_from_slice(s);
+    }
+    Ok((e, q))
+}
+
 /// Samples per step of the corrupted-image pipeline (bounds memory: the
 /// corrupted images of one step are held at once).
 const STEP: usize = 512;
@@ -212,9 +216,10 @@ pub fn build(
 /// when given: a bank of the same images, producers and batch with no slots
 /// (the one the heads without corruptions use), whose rows are those that
 /// [`build`] would compute, bit for bit, since every row is computed in the
-/// same batches. Probes `clean` lacks are computed from its embeddings (the
-/// decoder alone, in the same batches); probes it has that `p` does not ask
-/// for are dropped.
+/// same batches. If `clean` lacks the RGB probes `p` asks for, its RGB rows
+/// are encoded again (the appearance statistics need the encoder's
+/// activations); missing depth probes come from the maps; probes it has that
+/// `p` does not ask for are dropped.
 pub fn build_on(
     p: &Producers<'_>,
     images: &Images,
@@ -237,20 +242,11 @@ pub fn build_on(
     // `extract_features`, so clean rows are bit-identical to its cache.
     let step_len = p.batch.max(1) * (STEP / p.batch.max(1)).max(1);
     let (mut rgb, mut depth) = match clean {
-        Some(c) => clean_rows_of(p, images, c)?,
-        None => {
-            let mut rgb = SensorRows::default();
-            let mut depth = SensorRows::default();
-            for step in all.chunks(step_len) {
-                let ims: Vec<Vec<u8>> = step.iter().map(|&i| rgb_of(i)).collect();
-                p.rgb_rows(&ims, side, &mut rgb)?;
-                let maps: Vec<Vec<f32>> = step.iter().map(|&i| depth_of(i)).collect();
-                p.depth_rows(&maps, side, &mut depth)?;
-            }
-            p.rgb_rows(&[vec![0u8; 3 * px]], side, &mut rgb)?;
-            p.depth_rows(&[vec![0f32; px]], side, &mut depth)?;
-            (rgb, depth)
-        }
+        Some(c) => clean_rows_of(p, images, c, step_len)?,
+        None => (
+            clean_rgb_rows(p, images, step_len)?,
+            clean_depth_rows(p, images, step_len)?,
+        ),
     };
     for slot in rgb_slots {
         for step in all.chunks(step_len) {
@@ -298,12 +294,46 @@ pub fn build_on(
     })
 }
 
+/// RGB rows of every clean sample, then the blank row alone, in steps of
+/// `step_len` samples (whole batches): [`build`]'s batches.
+fn clean_rgb_rows(p: &Producers<'_>, images: &Images, step_len: usize) -> Result<SensorRows> {
+    let px = images.side * images.side;
+    let mut rgb = SensorRows::default();
+    let all: Vec<usize> = (0..images.n).collect();
+    for step in all.chunks(step_len) {
+        let ims: Vec<Vec<u8>> = step
+            .iter()
+            .map(|&i| images.rgb[i * 3 * px..(i + 1) * 3 * px].to_vec())
+            .collect();
+        p.rgb_rows(&ims, images.side, &mut rgb)?;
+    }
+    p.rgb_rows(&[vec![0u8; 3 * px]], images.side, &mut rgb)?;
+    Ok(rgb)
+}
+
+/// Depth rows of every clean sample, then the blank row, as [`clean_rgb_rows`].
+fn clean_depth_rows(p: &Producers<'_>, images: &Images, step_len: usize) -> Result<SensorRows> {
+    let px = images.side * images.side;
+    let mut depth = SensorRows::default();
+    let all: Vec<usize> = (0..images.n).collect();
+    for step in all.chunks(step_len) {
+        let maps: Vec<Vec<f32>> = step
+            .iter()
+            .map(|&i| images.depth[i * px..(i + 1) * px].to_vec())
+            .collect();
+        p.depth_rows(&maps, images.side, &mut depth)?;
+    }
+    p.depth_rows(&[vec![0f32; px]], images.side, &mut depth)?;
+    Ok(depth)
+}
+
 /// The clean and blank rows of `clean` (checked against `images`), with
 /// exactly the probes `p` asks for (see [`build_on`]).
 fn clean_rows_of(
     p: &Producers<'_>,
     images: &Images,
     clean: SensorBank,
+    step_len: usize,
 ) -> Result<(SensorRows, SensorRows)> {
     let n = images.n;
     let px = images.side * images.side;
@@ -327,9 +357,10 @@ fn clean_rows_of(
         return Ok((rgb, depth));
     }
     if rgb.probe_dim == 0 {
-        // The batches `build` encodes the clean rows in, then the blank row alone.
-        rgb.probes = p.rgb_probes_of_rows(&rgb, &[0..n, n..n + 1])?;
-        rgb.probe_dim = RGB_PROBES;
+        // The appearance statistics need the encoder's activations, not just
+        // the stored embeddings: encode the clean rows again, in `build`'s
+        // batches, so the embeddings keep their bits.
+        rgb = clean_rgb_rows(p, images, step_len)?;
     }
     if depth.probe_dim == 0 {
         depth.probes = (0..n)
@@ -416,7 +447,7 @@ impl SensorBank {
         })
     }
 
-    /// The probes of every clean sample: `[n, 1]` RGB, `[n, 2]` depth.
+    /// The probes of every clean sample: `[n, RGB_PROBES]` RGB, `[n, 2]` depth.
     pub fn clean_probes(&self) -> (&[f32], &[f32]) {
         (
             &self.rgb.probes[..self.n * self.rgb.probe_dim],
@@ -462,8 +493,9 @@ mod tests {
     #[test]
     fn a_bank_built_on_clean_rows_equals_one_built_from_scratch() {
         let (seg_vm, depth_vm) = (VarMap::new(), VarMap::new());
+        // The appearance probe needs 16 and 32 channels in the first two convs.
         let seg_cfg = SegNetConfig {
-            channels: vec![8, 16, 16, 16],
+            channels: vec![16, 32, 16, 16],
             embedding_dim: 4,
             n_classes: 3,
             ..Default::default()
