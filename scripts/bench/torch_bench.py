@@ -119,10 +119,10 @@ def run(args, threads):
 
     def health_step(seg, depth, head, rgb, dep):
         # The gated health head with its signals, as crates/fusion-core/src/bench/workloads.rs.
-        e = seg.encode(rgb)
+        e, appearance = seg.encoder.forward_with_appearance(rgb)
         entropy = mean_entropy(seg.decoder(e))
-        probes = torch.stack([entropy, (dep <= 0).float().mean().reshape(1),
-                              (dep >= 1).float().mean().reshape(1)], 1)
+        probes = torch.cat([entropy[:, None], appearance, (dep <= 0).float().mean().reshape(1, 1),
+                            (dep >= 1).float().mean().reshape(1, 1)], 1)
         steer, _ = head(depth.features(dep), e, probes)
         return steer
 
@@ -168,6 +168,34 @@ def check(directory, tol=1e-4):
             "depth_steer": depth(io["depth"]),
             "fusion_steer": head(io["depth_features"], io["seg_embedding"]),
         }
+    health = HealthHead()
+    health.load_state_dict(load_file(f"{directory}/health.safetensors"), strict=True)
+    health.eval()
+    with torch.no_grad():
+        e, appearance = seg.encoder.forward_with_appearance(io["health_rgb"])
+        dep = io["health_depth"]
+        probes = torch.cat([mean_entropy(seg.decoder(e))[:, None], appearance,
+                            (dep <= 0).float().flatten(1).mean(1, keepdim=True),
+                            (dep >= 1).float().flatten(1).mean(1, keepdim=True)], 1)
+        ours["health_depth_features"] = depth.features(dep)
+        ours["health_embedding"] = e
+        ours["health_probes"] = probes
+        # The head on candle's inputs, so its check does not inherit the producers' last bits.
+        d_in, e_in, q_in = io["health_depth_features"], io["health_embedding"], io["health_probes"]
+        steer, log_b = health(d_in, e_in, q_in)
+        ours["health_steer"], ours["health_log_scale"] = steer, log_b
+        ours["health_gate_margin"] = health.gate_margins(d_in, e_in, q_in)
+    m = ours["health_gate_margin"]
+    paths = {k: int(v.sum()) for k, v in (("none", (m[:, 0] <= 0) & (m[:, 1] <= 0)),
+                                          ("depth", (m[:, 0] > 0) & (m[:, 1] <= 0)),
+                                          ("rgb", (m[:, 0] <= 0) & (m[:, 1] > 0)),
+                                          ("both", (m[:, 0] > 0) & (m[:, 1] > 0)))}
+    g = health.health.gate
+    both = (m[:, 0] > 0) & (m[:, 1] > 0)
+    rgb_kept = both & (m[:, 1] / (g.rgb.threshold - g.rgb.median).clamp_min(1e-3)
+                       < m[:, 0] / (g.depth.threshold - g.depth.median).clamp_min(1e-3))
+    paths["both, RGB kept"], paths["both, depth net"] = int(rgb_kept.sum()), int((both & ~rgb_kept).sum())
+    print(f"check: health gate paths over {m.shape[0]} frames: {paths}", file=sys.stderr)
     worst = 0.0
     for name, t in ours.items():
         want = io[name]

@@ -26,6 +26,19 @@ class SegEncoder(nn.Module):
             x = F.relu(getattr(self, f"conv{i + 1}")(x))
         return self.fc(x.flatten(1))  # [B, 8192] -> [B, 64], linear embedding
 
+    def forward_with_appearance(self, x, layers=2):
+        """The embedding and the appearance statistics [B, 96]: per-channel spatial
+        mean and (population) std of conv1's and conv2's ReLU outputs, as
+        SegNet::embed_with_appearance (models/seg_net.rs)."""
+        stats = []
+        for i in range(self.n):
+            x = F.relu(getattr(self, f"conv{i + 1}")(x))
+            if i < layers:
+                h = x.flatten(2)
+                mean = h.mean(2, keepdim=True)
+                stats += [mean.squeeze(2), (h - mean).square().mean(2).sqrt()]
+        return self.fc(x.flatten(1)), torch.cat(stats, 1)
+
 
 class SegDecoder(nn.Module):
     """[B, 64] -> [B, C, 128, 128]; linear + ReLU, transposed convs (last without ReLU)."""
@@ -163,10 +176,16 @@ class Stats(nn.Module):
         return torch.log1p(d2 / x.shape[1])
 
 
+APPEARANCE_DIM = 2 * (16 + 32)  # models/health.rs
+RGB_PROBES = 1 + APPEARANCE_DIM  # seg entropy, appearance statistics
+N_SIGNALS = 6
+
+
 class GateSide(nn.Module):
     def __init__(self, features, n_probes, features_name):
         super().__init__()
         self.register_buffer("threshold", torch.full((1,), torch.finfo(torch.float32).max))
+        self.register_buffer("median", torch.zeros(1))
         self.register_buffer(features_name, torch.zeros(features))
         self.register_buffer("blank_probes", torch.zeros(n_probes))
 
@@ -175,7 +194,7 @@ class Gate(nn.Module):
     def __init__(self, depth_dim=5, embedding_dim=64):
         super().__init__()
         self.depth = GateSide(depth_dim, 2, "blank_features")
-        self.rgb = GateSide(embedding_dim, 1, "blank_embedding")
+        self.rgb = GateSide(embedding_dim, RGB_PROBES, "blank_embedding")
         self.fallback = Control(depth_dim, 10)  # the depth net's control layers
 
 
@@ -183,12 +202,16 @@ class Health(nn.Module):
     def __init__(self, depth_dim=5, embedding_dim=64):
         super().__init__()
         self.embedding, self.depth = Stats(embedding_dim), Stats(depth_dim)
-        self.signals = Standardise(5)
+        self.appearance = Stats(APPEARANCE_DIM)
+        self.signals = Standardise(N_SIGNALS)
         self.gate = Gate(depth_dim, embedding_dim)
 
     def standardised(self, d, e, q):
-        """[B, 5]: rgb_mahalanobis, seg_entropy, depth_mahalanobis, depth_invalid, depth_far."""
-        raw = torch.cat([self.embedding.log_distance(e), q[:, :1], self.depth.log_distance(d), q[:, 1:]], 1)
+        """[B, 6]: rgb_mahalanobis, seg_entropy, rgb_appearance, depth_mahalanobis,
+        depth_invalid, depth_far; probes q [B, 99]: entropy, appearance, invalid, far."""
+        raw = torch.cat([self.embedding.log_distance(e), q[:, :1],
+                         self.appearance.log_distance(q[:, 1:RGB_PROBES]),
+                         self.depth.log_distance(d), q[:, RGB_PROBES:]], 1)
         return self.signals(raw)
 
 
@@ -200,28 +223,39 @@ class HealthHead(nn.Module):
         super().__init__()
         f = depth_dim + embedding_dim
         self.standardise = InputStats(depth_dim, embedding_dim)
-        self.conditional = Conditional(f + 5, 10, cond_size)
+        self.conditional = Conditional(f + N_SIGNALS, 10, cond_size)
         self.control = Control(f + cond_size, 10)
-        self.certainty = Control(f + cond_size + 5, 10)
+        self.certainty = Control(f + cond_size + N_SIGNALS, 10)
         self.health = Health(depth_dim, embedding_dim)
+
+    def gate_margins(self, d, e, q):
+        """[B, 2] (depth, RGB): each sensor's gate score (its largest standardised
+        signal) minus its threshold; > 0: gated."""
+        g = self.health.gate
+        h = self.health.standardised(d, e, q)
+        return torch.cat([h[:, 3:].amax(1, keepdim=True) - g.depth.threshold,
+                          h[:, :3].amax(1, keepdim=True) - g.rgb.threshold], 1)
 
     def forward(self, d, e, q):
         g = self.health.gate
-        h = self.health.standardised(d, e, q)
-        m_depth = h[:, 2:].amax(1, keepdim=True) - g.depth.threshold
-        m_rgb = h[:, :2].amax(1, keepdim=True) - g.rgb.threshold
+        m = self.gate_margins(d, e, q)
+        m_depth, m_rgb = m[:, :1], m[:, 1:]
         gd, ge = m_depth > 0, m_rgb > 0
+        # Both gated: keep the RGB when its normalised margin is the smaller.
+        n_depth = m_depth / (g.depth.threshold - g.depth.median).clamp_min(1e-3)
+        n_rgb = m_rgb / (g.rgb.threshold - g.rgb.median).clamp_min(1e-3)
+        replace_e = ge & ~(gd & (n_rgb < n_depth))
         dg = torch.where(gd, g.depth.blank_features, d)
-        eg = torch.where(ge, g.rgb.blank_embedding, e)
-        qg = torch.cat([torch.where(ge, g.rgb.blank_probes, q[:, :1]),
-                        torch.where(gd, g.depth.blank_probes, q[:, 1:])], 1)
+        eg = torch.where(replace_e, g.rgb.blank_embedding, e)
+        qg = torch.cat([torch.where(replace_e, g.rgb.blank_probes, q[:, :RGB_PROBES]),
+                        torch.where(gd, g.depth.blank_probes, q[:, RGB_PROBES:])], 1)
         h = self.health.standardised(dg, eg, qg).clamp(-10, 10)
         f = torch.cat([self.standardise.depth(dg), self.standardise.embedding(eg)], 1)
         c = self.conditional(torch.cat([f, h], 1))
         x = torch.cat([f, c], 1)
         steer = self.control(x)
         log_b = self.certainty(torch.cat([x, h], 1)).clamp(-15, 3)
-        steer = torch.where(ge & (m_depth <= m_rgb), g.fallback(d), steer)
+        steer = torch.where(replace_e, g.fallback(d), steer)
         return steer, log_b
 
 

@@ -1178,3 +1178,43 @@ fn weight_files_load_strictly() {
     std::fs::write(&path, b"not safetensors").unwrap();
     assert!(load_weights_strict(&path, &vm2).is_err());
 }
+
+/// `bench --export-dir`'s gated health head (the PyTorch twin's numeric
+/// check, scripts/bench/torch_bench.py --check) is a file that reproduces
+/// its exported outputs: its constants were set in the VarMap, and the file
+/// the twin loads carries them. The export itself refuses a batch that
+/// misses a gate path.
+#[test]
+fn the_exported_health_head_reproduces_its_exported_outputs() {
+    let dir = tempfile::tempdir().unwrap();
+    for seed in [1, 2, 3] {
+        fusion_core::bench::export::export(dir.path(), seed).unwrap();
+    }
+    let dev = Device::Cpu;
+    let weights =
+        candle_core::safetensors::load(dir.path().join("health.safetensors"), &dev).unwrap();
+    let io = candle_core::safetensors::load(dir.path().join("io.safetensors"), &dev).unwrap();
+    let vb = VarBuilder::from_tensors(weights, DType::F32, &dev);
+    let head = FusionHead::new(&fusion_core::bench::workloads::health_config(), vb).unwrap();
+    let q = &io["health_probes"];
+    assert_eq!(q.dims(), [16, 99]);
+    let out = head
+        .forward_with_probes(
+            &io["health_depth_features"],
+            &io["health_embedding"],
+            Some(q),
+        )
+        .unwrap();
+    let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(bits(&out.steer), bits(&io["health_steer"]));
+    assert_eq!(
+        bits(out.gate.as_ref().unwrap()),
+        bits(&io["health_gate_margin"])
+    );
+    // Some frames gated, some not, on each sensor.
+    let m = bits(&io["health_gate_margin"]);
+    for col in 0..2 {
+        let gated = m.iter().skip(col).step_by(2).filter(|&&v| v > 0.0).count();
+        assert!(gated > 0 && gated < 16, "sensor {col}: {gated} of 16 gated");
+    }
+}

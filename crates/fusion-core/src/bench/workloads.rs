@@ -170,6 +170,8 @@ pub struct HealthModels {
     pub seg: SegNet,
     pub depth: DepthNet,
     pub head: FusionHead,
+    /// The three nets' variables (seg, depth, head), for `--export-dir`.
+    pub vms: [VarMap; 3],
 }
 
 /// The head config of `configs/*/fusion-health-gate.toml`.
@@ -187,13 +189,14 @@ impl HealthModels {
     /// Seeded random weights; the health constants keep their neutral
     /// initial values (the cost of every operation is the same).
     pub fn new(seed: u64, kernels: Kernels) -> Result<Self> {
-        let (_, seg) = build(seed, |vb| SegNet::new(&seg_config(kernels), vb))?;
-        let (_, depth) = build(seed + 1, |vb| DepthNet::new(&depth_config(kernels), vb))?;
-        let (_, head) = build(seed + 2, |vb| FusionHead::new(&health_config(), vb))?;
+        let (vm_s, seg) = build(seed, |vb| SegNet::new(&seg_config(kernels), vb))?;
+        let (vm_d, depth) = build(seed + 1, |vb| DepthNet::new(&depth_config(kernels), vb))?;
+        let (vm_h, head) = build(seed + 2, |vb| FusionHead::new(&health_config(), vb))?;
         Ok(Self {
             seg: seg.detached(),
             depth: depth.detached(),
             head,
+            vms: [vm_s, vm_d, vm_h],
         })
     }
 
@@ -201,14 +204,27 @@ impl HealthModels {
     /// decoder entropy, depth features and fractions, then the head
     /// (Mahalanobis distances, gate, fallback, certainty). `[1, 1]` steer.
     pub fn step(&self, rgb: &Tensor, depth: &Tensor) -> Result<Tensor> {
-        // [1, 3, 128, 128] -> [1, 64] and [97] (entropy, appearance statistics)
-        let (e, mut q) = crate::features::bank::rgb_probes(&self.seg, rgb)?;
-        let d = self.depth.features(depth)?; // [1, 1, 128, 128] -> [1, 5]
-        let map = depth.flatten_all()?.to_vec1::<f32>()?;
-        q.extend(crate::models::health::depth_probes(&map));
-        let n = q.len();
-        let q = Tensor::from_vec(q, (1, n), &Device::Cpu)?;
+        let (d, e, q) = self.inputs(rgb, depth)?;
         Ok(self.head.forward_with_probes(&d, &e, Some(&q))?.steer)
+    }
+
+    /// The head's inputs of a batch: depth features `[B, 5]`, embedding
+    /// `[B, 64]` and probes `[B, 99]` (entropy, appearance statistics,
+    /// invalid and far fractions), as features::bank computes them.
+    pub fn inputs(&self, rgb: &Tensor, depth: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        // [B, 3, 128, 128] -> [B, 64] and [B * 97] (entropy, appearance statistics)
+        let (e, q_rgb) = crate::features::bank::rgb_probes(&self.seg, rgb)?;
+        let d = self.depth.features(depth)?; // [B, 1, 128, 128] -> [B, 5]
+        let b = d.dim(0)?;
+        let maps = depth.flatten_from(1)?.to_vec2::<f32>()?;
+        let nr = q_rgb.len() / b.max(1);
+        let mut q = Vec::with_capacity(q_rgb.len() + 2 * b);
+        for (row, map) in q_rgb.chunks(nr).zip(&maps) {
+            q.extend_from_slice(row);
+            q.extend(crate::models::health::depth_probes(map));
+        }
+        let n = q.len() / b.max(1);
+        Ok((d, e, Tensor::from_vec(q, (b, n), &Device::Cpu)?))
     }
 }
 
