@@ -42,14 +42,7 @@ fn config(world: WorldKind) -> SimConfig {
     cfg.expert.kind = ExpertKind::Autopilot;
     if world == WorldKind::Town {
         // configs/quick/datagen.toml's road users.
-        cfg.traffic = TrafficConfig {
-            lead_vehicles_per_km: 2.0,
-            oncoming_vehicles_per_km: 10.0,
-            parked_vehicles_per_km: 10.0,
-            pedestrians_per_km: 30.0,
-            crossings_per_km: 2.0,
-            traffic_lights: true,
-        };
+        cfg.traffic = TrafficConfig::shipped_town();
     }
     cfg.validate().expect("a valid simulator config");
     cfg

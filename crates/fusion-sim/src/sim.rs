@@ -647,14 +647,7 @@ mod tests {
     fn the_renderers_pruned_searches_change_no_pixel() {
         let town = SimConfig {
             world: WorldKind::Town,
-            traffic: TrafficConfig {
-                lead_vehicles_per_km: 2.0,
-                oncoming_vehicles_per_km: 10.0,
-                parked_vehicles_per_km: 10.0,
-                pedestrians_per_km: 30.0,
-                crossings_per_km: 2.0,
-                traffic_lights: true,
-            },
+            traffic: TrafficConfig::shipped_town(),
             ..SimConfig::default()
         };
         for cfg in [SimConfig::default(), town] {

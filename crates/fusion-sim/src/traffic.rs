@@ -70,6 +70,20 @@ pub const BRAKE_MARGIN_M: f64 = 4.0;
 pub const CORRIDOR_HALF_M: f64 = 1.0;
 
 impl TrafficConfig {
+    /// The road users of `configs/quick/datagen.toml` and
+    /// `configs/paper/datagen.toml`, for tests and benches that drive in
+    /// the shipped town's traffic.
+    pub fn shipped_town() -> TrafficConfig {
+        TrafficConfig {
+            lead_vehicles_per_km: 2.0,
+            oncoming_vehicles_per_km: 10.0,
+            parked_vehicles_per_km: 10.0,
+            pedestrians_per_km: 30.0,
+            crossings_per_km: 2.0,
+            traffic_lights: true,
+        }
+    }
+
     pub fn is_empty(&self) -> bool {
         *self == TrafficConfig::default()
     }

@@ -208,6 +208,24 @@ frames_per_episode = 10
         );
     }
 
+    /// `TrafficConfig::shipped_town`, which tests and benches drive in, is
+    /// what the shipped quick and paper profiles record with.
+    #[test]
+    fn the_shipped_profiles_record_in_the_shipped_towns_traffic() {
+        for profile in ["quick", "paper"] {
+            let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../../configs")
+                .join(profile)
+                .join("datagen.toml");
+            let cfg = DatagenConfig::load(&path).unwrap();
+            assert_eq!(
+                cfg.sim.traffic,
+                fusion_sim::traffic::TrafficConfig::shipped_town(),
+                "{profile}"
+            );
+        }
+    }
+
     #[test]
     fn bad_values_name_the_field() {
         let unknown_weather = MINIMAL.replace("\"MidRainSunset\"", "\"Drizzle\"");

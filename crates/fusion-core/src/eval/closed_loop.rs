@@ -606,14 +606,7 @@ mod tests {
     /// turns (junctions included) with no collision and no red light run.
     #[test]
     fn the_autopilot_succeeds_in_town_traffic() {
-        let cfg = town(fusion_sim::traffic::TrafficConfig {
-            lead_vehicles_per_km: 2.0,
-            oncoming_vehicles_per_km: 10.0,
-            parked_vehicles_per_km: 10.0,
-            pedestrians_per_km: 30.0,
-            crossings_per_km: 2.0,
-            traffic_lights: true,
-        });
+        let cfg = town(fusion_sim::traffic::TrafficConfig::shipped_town());
         let drive_cfg = DriveConfig {
             max_steps: 1500,
             ..DriveConfig::default()
