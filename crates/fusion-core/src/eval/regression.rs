@@ -3,12 +3,13 @@
 //!
 //! Integers, booleans and strings must be equal, except fields that name
 //! where a file lies (`path`, `config_file`) and the sha256 of weight files;
-//! floats must agree within a relative tolerance. Training on the fixtures is
-//! deterministic on one machine, but the last bits of the weights may differ
-//! on a CPU with other SIMD kernels (the gemm crate picks AVX-512 or AVX2 at
-//! run time), which would change every hash while the losses agree to far
-//! better than the tolerance. A real change to data, models or training moves
-//! the losses past it.
+//! floats must agree within a relative tolerance. Training on the fixtures
+//! gives the same bits at any thread count and on any x86-64 CPU with AVX2
+//! and FMA (docs/performance.md, "Same bits on every CPU"); the hashes are
+//! left out and the tolerance kept for other platforms (another architecture,
+//! another libm), where the last bits may differ. It is not a margin for
+//! chaotic outputs: the closed loop's lateral errors moved by up to 4.6 %
+//! when the bits did (session 9), so bits that move show here.
 
 use serde_json::Value;
 

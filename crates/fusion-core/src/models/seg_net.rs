@@ -34,8 +34,8 @@ use candle_nn::{
 use serde::{Deserialize, Serialize};
 
 use crate::ops::{
-    conv2d_layer, conv_transpose2d_layer, detach_conv2d, detach_conv_transpose2d, detach_linear,
-    Kernels,
+    conv2d_layer, conv_transpose2d_layer, dense_layer, detach_conv2d, detach_conv_transpose2d,
+    detach_linear, Kernels,
 };
 
 /// The conv geometry of every layer: kernel 4, stride 2, padding 1.
@@ -225,9 +225,20 @@ impl SegNet {
         Ok(())
     }
 
+    /// The encoder's last layer (8192 -> 64), through [`dense_layer`] (the
+    /// same bits on every CPU with the fused kernels).
+    fn enc_linear(&self, x: &Tensor) -> Result<Tensor> {
+        dense_layer(&self.enc_fc, x, self.kernels)
+    }
+
+    /// The decoder's first layer (64 -> 8192); see [`SegNet::enc_linear`].
+    fn dec_linear(&self, z: &Tensor) -> Result<Tensor> {
+        dense_layer(&self.dec_fc, z, self.kernels)
+    }
+
     /// Encoder: `[B, 3, 128, 128] -> [B, 64]` latent semantic embedding.
     pub fn encode(&self, x: &Tensor) -> Result<Tensor> {
-        self.enc_fc.forward(&self.encoder_convs(x)?) // [B, 8192] -> [B, 64]
+        self.enc_linear(&self.encoder_convs(x)?) // [B, 8192] -> [B, 64]
     }
 
     /// [`SegNet::encode`] with the last linear layer applied one sample at a
@@ -240,7 +251,7 @@ impl SegNet {
     pub fn embed(&self, x: &Tensor) -> Result<Tensor> {
         let x = self.encoder_convs(x)?; // [B, 8192]
         let rows = (0..x.dim(0)?)
-            .map(|i| self.enc_fc.forward(&x.narrow(0, i, 1)?)) // [1, 8192] -> [1, 64]
+            .map(|i| self.enc_linear(&x.narrow(0, i, 1)?)) // [1, 8192] -> [1, 64]
             .collect::<Result<Vec<_>>>()?;
         Tensor::cat(&rows, 0) // [B, 64]
     }
@@ -269,7 +280,7 @@ impl SegNet {
             bail!("seg net: the appearance statistics need {APPEARANCE_LAYERS} encoder convs")
         }
         let rows = (0..flat.dim(0)?)
-            .map(|i| self.enc_fc.forward(&flat.narrow(0, i, 1)?))
+            .map(|i| self.enc_linear(&flat.narrow(0, i, 1)?))
             .collect::<Result<Vec<_>>>()?;
         Ok((Tensor::cat(&rows, 0)?, Tensor::cat(&stats, 1)?))
     }
@@ -305,7 +316,7 @@ impl SegNet {
             )
         }
         let (c, s) = self.bottleneck;
-        let mut x = self.dec_fc.forward(z)?.relu()?; // [B, 64] -> [B, 8192]
+        let mut x = self.dec_linear(z)?.relu()?; // [B, 64] -> [B, 8192]
         x = x.reshape((b, c, s, s))?; // -> [B, 128, 8, 8]
         for i in 0..self.deconvs.len() {
             x = self.deconv(i, &x)?; // [B, c, s, s] -> [B, c/2, 2s, 2s]
@@ -325,10 +336,10 @@ impl SegNet {
         }
         let f = h.flatten_from(1)?;
         out.push(("flatten".into(), f.clone()));
-        let z = self.enc_fc.forward(&f)?;
+        let z = self.enc_linear(&f)?;
         out.push(("embedding".into(), z.clone()));
         let (c, s) = self.bottleneck;
-        let d = self.dec_fc.forward(&z)?.relu()?;
+        let d = self.dec_linear(&z)?.relu()?;
         out.push(("decoder.fc".into(), d.clone()));
         let mut d = d.reshape((z.dim(0)?, c, s, s))?;
         out.push(("reshape".into(), d.clone()));

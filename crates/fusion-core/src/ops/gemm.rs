@@ -1,10 +1,12 @@
 //! A bounds-checked f32 matrix product on top of the `gemm` crate (candle's own
 //! matmul backend), used by the convolution kernels.
 //!
-//! `gemm` is built with its `x86-v4` feature (workspace `Cargo.toml`), so it
-//! picks its AVX-512 micro-kernels at run time when the CPU has them
-//! (`is_x86_feature_detected!("avx512f")` inside `gemm`), else FMA/AVX2, else
-//! scalar. The kernels call it single-threaded: the convolutions split the
+//! The same product gives the same bits on every x86-64 CPU with AVX2 and
+//! FMA (docs/performance.md, "Same bits on every CPU"): `gemm` is built
+//! without its `x86-v4` feature (workspace `Cargo.toml`), so it runs its
+//! FMA/AVX2 micro-kernels on AVX-512 CPUs too (its AVX-512 ones order the
+//! sums otherwise), and [`matmul`] never hands it an inner dimension it would
+//! cut by the CPU's cache size ([`MAX_DEPTH`]). The kernels call it single-threaded: the convolutions split the
 //! batch over rayon's threads instead (`super::cpu::par_ranges_mut`), which
 //! suits their many small products. Giving a batch-1 sample's products the
 //! spare thread (`gemm`'s own split, removed in session 3) made 2-thread
@@ -80,36 +82,56 @@ pub fn matmul(dst: &mut [f32], lhs: Mat<'_>, rhs: Mat<'_>, accumulate: bool) {
         }
         return;
     }
-    // SAFETY: `gemm` reads lhs[i * rs + p * cs] for i < m, p < k, rhs likewise
-    // for p < k, j < n, and writes dst[i * n + j] for i < m, j < n. The `Mat`
-    // constructors checked that their buffers hold every such element (their
-    // largest index is (m - 1) * rs + (n - 1) * cs < m * n <= len), and `dst`
-    // was checked above. `dst` is a `&mut` borrow, so it aliases neither input.
-    // All strides fit in isize because the buffers' lengths do.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            lhs.data.as_ptr(),
-            lhs.cs as isize,
-            lhs.rs as isize,
-            rhs.data.as_ptr(),
-            rhs.cs as isize,
-            rhs.rs as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        )
+    // Fixed pieces of the inner dimension, summed in order (see MAX_DEPTH).
+    let pieces = k.div_ceil(MAX_DEPTH);
+    let depth = k.div_ceil(pieces);
+    for p0 in (0..k).step_by(depth) {
+        let kp = depth.min(k - p0);
+        // SAFETY: `gemm` reads lhs[p0 * cs + i * rs + p * cs] for i < m,
+        // p < kp (so p0 + p < k), rhs[p0 * rs + p * rs + j * cs] likewise for
+        // j < n, and writes dst[i * n + j] for i < m, j < n. The `Mat`
+        // constructors checked that their buffers hold every element of the
+        // whole m x k and k x n views (the largest index is (m - 1) * rs +
+        // (k - 1) * cs < len), and `dst` was checked above. `dst` is a `&mut`
+        // borrow, so it aliases neither input. All strides and offsets fit
+        // in isize because the buffers' lengths do.
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                kp,
+                dst.as_mut_ptr(),
+                1,
+                n as isize,
+                accumulate || p0 > 0,
+                lhs.data.as_ptr().add(p0 * lhs.cs),
+                lhs.cs as isize,
+                lhs.rs as isize,
+                rhs.data.as_ptr().add(p0 * rhs.rs),
+                rhs.cs as isize,
+                rhs.rs as isize,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            )
+        }
     }
 }
+
+/// The longest inner dimension one `gemm` call gets. `gemm` cuts a longer one
+/// into blocks whose length it derives from the CPU's L1 cache
+/// (`gemm_common::cache::kernel_params`, read from /sys at run time), and each
+/// block's partial sums are added to the result in turn, so the same product
+/// had other bits on a machine with another L1 (measured: the ci profile's
+/// seg weights and 18 report fields moved with a faked 48 KB 12-way L1 in
+/// place of this machine's 32 KB 8-way). Its blocks are never shorter than
+/// 512, so a call of at most 512 is one block on every machine: [`matmul`]
+/// cuts the inner dimension itself, into `ceil(k / 512)` equal pieces (the
+/// cut `gemm` makes when its L1 rule gives 512), and adds them in order.
+pub const MAX_DEPTH: usize = 512;
 
 /// Row groups of [`par_matmul`]: a product is cut into at most this many
 /// pieces of at least [`MIN_ROWS_PER_GROUP`] rows, by its row count alone, so
@@ -171,6 +193,8 @@ mod tests {
             (17, 3, 64),
             (64, 130, 9),
             (128, 300, 256),
+            // Longer than one piece (MAX_DEPTH): cut into 3 pieces of 434.
+            (7, 1301, 33),
         ] {
             let a: Vec<f32> = (0..m * k).map(|_| rng.normal() as f32).collect();
             let b: Vec<f32> = (0..k * n).map(|_| rng.normal() as f32).collect();

@@ -5,6 +5,8 @@
 //! - [`conv2d`], [`conv_transpose2d`]: convolution and transposed convolution
 //!   with bias and fused ReLU, forward and backward, lowered to a GEMM
 //!   ([`im2col`], [`gemm`]); f32 on the CPU, candle's stock ops elsewhere.
+//! - [`dense`]: a dense layer's inference forward through [`gemm`], whose
+//!   inner dimension is cut into fixed pieces (the same bits on every CPU).
 //! - [`cross_entropy`]: per-pixel softmax cross-entropy over `[B, C, H, W]`
 //!   and its gradient, each in one pass (`crate::train::pixel_cross_entropy`).
 //! - [`entropy`]: the seg decoder's per-pixel class entropy (the RGB health
@@ -26,6 +28,7 @@ pub mod conv2d;
 pub mod conv_transpose2d;
 pub mod cpu;
 pub mod cross_entropy;
+pub mod dense;
 pub mod entropy;
 pub mod gemm;
 pub mod im2col;
@@ -37,6 +40,7 @@ pub(crate) mod simd;
 pub use conv2d::{conv2d, conv2d_stock, Conv2dOp};
 pub use conv_transpose2d::{conv_transpose2d, conv_transpose2d_stock, ConvTranspose2dOp};
 pub use cross_entropy::PixelCrossEntropy;
+pub use dense::dense_layer;
 pub use maxpool::{max_pool2d, max_pool2x2, MaxPool2d};
 
 use serde::{Deserialize, Serialize};

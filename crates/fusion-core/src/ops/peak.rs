@@ -1,7 +1,9 @@
 //! The machine's FP32 fused multiply-add peak, for the roofline of
 //! `crate::bench::roofline`: a loop of independent vector FMAs whose operands
-//! never leave the registers, at the widest width the kernels use (AVX-512
-//! where the CPU has it, as `gemm` and [`super::simd`] pick; else AVX2+FMA).
+//! never leave the registers, at the CPU's widest width (AVX-512 where it has
+//! it, else AVX2+FMA): the machine's peak. `gemm` runs its AVX2+FMA kernels
+//! on every CPU (docs/performance.md, "Same bits on every CPU"), so on an
+//! AVX-512 machine the GEMMs can reach at most half of it.
 
 /// Independent accumulator vectors of the loop: enough to hide the FMA
 /// latency (4 cycles) on two FMA ports (8 in flight), with room to spare,
