@@ -9,8 +9,14 @@
 
 use candle_core::{DType, Device, Module, Tensor, Var};
 use candle_nn::{VarBuilder, VarMap};
-use fusion_core::models::{init_pytorch_default, DepthNet, DepthNetConfig, SegNet, SegNetConfig};
+use fusion_core::models::fusion::{is_trained, GateFallback};
+use fusion_core::models::health;
+use fusion_core::models::{
+    build_initialised, init_pytorch_default, CondActivation, DepthNet, DepthNetConfig,
+    FusionConfig, FusionHead, FusionMode, SegNet, SegNetConfig,
+};
 use fusion_core::ops::{conv2d, conv2d_stock, conv_transpose2d, conv_transpose2d_stock, Kernels};
+use fusion_core::train::loss::laplace_nll;
 use fusion_core::train::{
     huber, pixel_cross_entropy_stock, pixel_cross_entropy_with, AdamW, AdamWConfig, Gradients,
 };
@@ -411,4 +417,133 @@ fn fused_mean_entropy_is_bit_identical_to_the_candle_definition() {
         let ours = fusion_core::ops::entropy::mean_entropy(&x).unwrap();
         assert_eq!(ours, mean_entropy(&x).unwrap());
     }
+}
+
+/// A head of `cfg` with seeded random weights, input statistics and (health
+/// head) constants, the gate thresholds low enough that it gates some rows.
+fn random_head(cfg: &FusionConfig, seed: u64) -> (VarMap, FusionHead) {
+    let mut rng = Rng::new(seed);
+    let (vm, head) =
+        build_initialised(&mut rng, |vb| FusionHead::new(cfg, vb)).expect("head builds");
+    let data = vm.data().lock().unwrap();
+    for (name, var) in data.iter() {
+        let dims = var.dims().to_vec();
+        let t = if name.ends_with(".std") {
+            (randn(&mut rng, &dims, 0.2).abs().unwrap() + 0.5).unwrap()
+        } else if name.ends_with("threshold") {
+            Tensor::new(&[0.3f32], &Device::Cpu).unwrap()
+        } else if name.starts_with("standardise") || name.starts_with("health") {
+            randn(&mut rng, &dims, 0.3)
+        } else {
+            continue;
+        };
+        var.set(&t).unwrap();
+    }
+    drop(data);
+    (vm, head)
+}
+
+/// The fused step's loss and gradients against candle's autograd of the same
+/// head on one random batch: every trained variable, `max |a - b| / max |b|`.
+fn check_fused_step(cfg: &FusionConfig, seed: u64) {
+    let (vm, head) = random_head(cfg, seed);
+    let mut rng = Rng::new(seed + 100);
+    let b = 32;
+    let d = randn(&mut rng, &[b, cfg.depth_dim], 1.0);
+    let e = randn(&mut rng, &[b, cfg.embedding_dim], 1.0);
+    let q = randn(
+        &mut rng,
+        &[b, health::RGB_PROBES + health::DEPTH_PROBES],
+        1.0,
+    )
+    .abs()
+    .unwrap();
+    let probes = (cfg.mode == FusionMode::HealthConditional).then_some(&q);
+    // Targets wide enough that some residuals take Huber's linear branch.
+    let y = randn(&mut rng, &[b, 1], 1.5);
+    let out = head.forward_with_probes(&d, &e, probes).unwrap();
+    let mut loss = huber(&out.steer, &y).unwrap();
+    if let Some(s) = &out.log_scale {
+        loss = (loss + laplace_nll(&out.steer.detach(), s, &y).unwrap()).unwrap();
+    }
+    let grads = loss.backward().unwrap();
+    let target = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let step = head
+        .fused_step(&d, &e, probes, &target, true)
+        .unwrap()
+        .expect("the mode has a fused step");
+    let (fused_loss, fused) = (step.loss, step.grads);
+    let losses = head
+        .fused_step(&d, &e, probes, &target, false)
+        .unwrap()
+        .unwrap();
+    assert_eq!(losses.loss, fused_loss, "the losses alone are the step's");
+    assert!(losses.grads.is_empty());
+    let want = loss.to_scalar::<f32>().unwrap();
+    assert!(
+        (fused_loss - want).abs() <= 1e-5 * want.abs().max(1e-3),
+        "{:?}: loss {fused_loss} against {want}",
+        cfg.mode
+    );
+    let data = vm.data().lock().unwrap();
+    let mut checked = 0;
+    for (name, var) in data.iter().filter(|(n, _)| is_trained(n)) {
+        let reference = grads.get(var.as_tensor()).expect("candle has the gradient");
+        let (_, g) = fused
+            .iter()
+            .find(|(v, _)| v.id() == var.as_tensor().id())
+            .unwrap_or_else(|| panic!("{name}: no fused gradient"));
+        let r = rel_diff(g, reference);
+        assert!(r <= 1e-5, "{:?} {name}: relative difference {r}", cfg.mode);
+        checked += 1;
+    }
+    assert_eq!(
+        checked,
+        fused.len(),
+        "one fused gradient per trained variable"
+    );
+}
+
+#[test]
+fn fused_fusion_step_matches_candle_autograd_in_every_conditional_variant() {
+    let conditional = FusionConfig::default();
+    check_fused_step(&conditional, 1);
+    for (cond_size, activation, certainty) in [
+        (16, CondActivation::Tanh, false),
+        (4, CondActivation::None, true),
+    ] {
+        let cfg = FusionConfig {
+            cond_size,
+            cond_activation: activation,
+            certainty,
+            ..conditional.clone()
+        };
+        check_fused_step(&cfg, 2);
+    }
+    let health = FusionConfig {
+        mode: FusionMode::HealthConditional,
+        cond_size: 16,
+        certainty: true,
+        ..conditional.clone()
+    };
+    check_fused_step(&health, 3);
+    for fallback in [GateFallback::DepthNet, GateFallback::Head] {
+        let gated = FusionConfig {
+            gate_false_alarm: Some(0.005),
+            gate_fallback: Some(fallback),
+            ..health.clone()
+        };
+        check_fused_step(&gated, 4);
+    }
+    let multiplier = FusionConfig {
+        mode: FusionMode::Multiplier,
+        ..conditional
+    };
+    let (_, head) = random_head(&multiplier, 5);
+    let x = Tensor::zeros((2, 5), DType::F32, &Device::Cpu).unwrap();
+    let e = Tensor::zeros((2, 64), DType::F32, &Device::Cpu).unwrap();
+    assert!(head
+        .fused_step(&x, &e, None, &[0.0, 0.0], true)
+        .unwrap()
+        .is_none());
 }

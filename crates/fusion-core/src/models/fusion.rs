@@ -186,6 +186,19 @@ pub struct FusionOutput {
     pub gate: Option<Tensor>,
 }
 
+/// A batch's losses and gradients from [`FusionHead::fused_step`].
+#[derive(Debug, Clone)]
+pub struct FusedStep {
+    /// `huber` plus `nll`: what the step minimises.
+    pub loss: f32,
+    /// The steer's Huber loss, batch mean.
+    pub huber: f32,
+    /// The certainty net's Laplace NLL, batch mean (`certainty = true`).
+    pub nll: Option<f32>,
+    /// `(variable, gradient)` of every trained variable.
+    pub grads: Vec<(Tensor, Tensor)>,
+}
+
 /// Bounds of the predicted `log b` (keeps `exp` finite early in training).
 pub const LOG_SCALE_RANGE: (f64, f64) = (-15.0, 3.0);
 
@@ -204,10 +217,22 @@ impl Control {
         })
     }
 
+    fn detached(&self) -> Self {
+        Self {
+            fc1: detached(&self.fc1),
+            fc2: detached(&self.fc2),
+        }
+    }
+
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let h = self.fc1.forward(x)?.relu()?; // [B, in] -> [B, 10]
         self.fc2.forward(&h) // [B, 10] -> [B, 1]
     }
+}
+
+/// `l` with its weight and bias detached (same storage, no graph).
+fn detached(l: &Linear) -> Linear {
+    Linear::new(l.weight().detach(), l.bias().map(Tensor::detach))
 }
 
 /// Prefix of the standardisation constants in a head's file; they are set
@@ -265,8 +290,8 @@ impl GateConsts {
                 // Constants copied from the depth net, never initialised or trained.
                 let f = vb.pp("fallback");
                 let layer = |vb: VarBuilder, input: usize, out: usize| -> Result<Linear> {
-                    let w = vb.get_with_hints((out, input), "weight", Init::Const(0.0))?;
-                    let b = vb.get_with_hints(out, "bias", Init::Const(0.0))?;
+                    let w = constant(&vb, (out, input), "weight", Init::Const(0.0))?;
+                    let b = constant(&vb, out, "bias", Init::Const(0.0))?;
                     Ok(Linear::new(w, Some(b)))
                 };
                 Some(Control {
@@ -280,29 +305,36 @@ impl GateConsts {
         // Until fitted the thresholds gate nothing.
         let never = Init::Const(f64::from(f32::MAX));
         Ok(Self {
-            depth_threshold: d.get_with_hints(1, "threshold", never)?,
-            rgb_threshold: r.get_with_hints(1, "threshold", never)?,
-            depth_median: d.get_with_hints(1, "median", Init::Const(0.0))?,
-            rgb_median: r.get_with_hints(1, "median", Init::Const(0.0))?,
-            blank_depth: d.get_with_hints(depth_dim, "blank_features", Init::Const(0.0))?,
-            blank_depth_probes: d.get_with_hints(
+            depth_threshold: constant(&d, 1, "threshold", never)?,
+            rgb_threshold: constant(&r, 1, "threshold", never)?,
+            depth_median: constant(&d, 1, "median", Init::Const(0.0))?,
+            rgb_median: constant(&r, 1, "median", Init::Const(0.0))?,
+            blank_depth: constant(&d, depth_dim, "blank_features", Init::Const(0.0))?,
+            blank_depth_probes: constant(
+                &d,
                 health::DEPTH_PROBES,
                 "blank_probes",
                 Init::Const(0.0),
             )?,
-            blank_embedding: r.get_with_hints(
-                embedding_dim,
-                "blank_embedding",
-                Init::Const(0.0),
-            )?,
-            blank_rgb_probes: r.get_with_hints(
-                health::RGB_PROBES,
-                "blank_probes",
-                Init::Const(0.0),
-            )?,
+            blank_embedding: constant(&r, embedding_dim, "blank_embedding", Init::Const(0.0))?,
+            blank_rgb_probes: constant(&r, health::RGB_PROBES, "blank_probes", Init::Const(0.0))?,
             fallback,
         })
     }
+}
+
+/// A constant of the head's file (standardisation, health fit, gate):
+/// stored in the VarMap so that it is saved and loaded, but detached, so
+/// that no forward records a graph through it and no backward computes its
+/// gradient (nothing trains it). The detached tensor shares the variable's
+/// storage, so `Var::set` (fitting, loading) still reaches it.
+fn constant<S: Into<candle_core::Shape>>(
+    vb: &VarBuilder,
+    shape: S,
+    name: &str,
+    init: Init,
+) -> Result<Tensor> {
+    Ok(vb.get_with_hints(shape, name, init)?.detach())
 }
 
 /// `[B, N]` rows of `x` where `mask` `[B, 1]` is set replaced by `row` `[N]`.
@@ -349,26 +381,24 @@ impl HealthConsts {
         };
         Ok(Self {
             gate,
-            emb_mean: e.get_with_hints(embedding_dim, "mean", Init::Const(0.0))?,
-            emb_precision: e.get_with_hints(
+            emb_mean: constant(&e, embedding_dim, "mean", Init::Const(0.0))?,
+            emb_precision: constant(
+                &e,
                 (embedding_dim, embedding_dim),
                 "precision",
                 Init::Const(0.0),
             )?,
-            app_mean: a.get_with_hints(health::APPEARANCE_DIM, "mean", Init::Const(0.0))?,
-            app_precision: a.get_with_hints(
+            app_mean: constant(&a, health::APPEARANCE_DIM, "mean", Init::Const(0.0))?,
+            app_precision: constant(
+                &a,
                 (health::APPEARANCE_DIM, health::APPEARANCE_DIM),
                 "precision",
                 Init::Const(0.0),
             )?,
-            depth_mean: d.get_with_hints(depth_dim, "mean", Init::Const(0.0))?,
-            depth_precision: d.get_with_hints(
-                (depth_dim, depth_dim),
-                "precision",
-                Init::Const(0.0),
-            )?,
-            signal_mean: s.get_with_hints(n, "mean", Init::Const(0.0))?,
-            signal_std: s.get_with_hints(n, "std", Init::Const(1.0))?,
+            depth_mean: constant(&d, depth_dim, "mean", Init::Const(0.0))?,
+            depth_precision: constant(&d, (depth_dim, depth_dim), "precision", Init::Const(0.0))?,
+            signal_mean: constant(&s, n, "mean", Init::Const(0.0))?,
+            signal_std: constant(&s, n, "std", Init::Const(1.0))?,
         })
     }
 
@@ -472,8 +502,8 @@ struct Standardise {
 impl Standardise {
     fn new(dim: usize, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            mean: vb.get_with_hints(dim, "mean", Init::Const(0.0))?,
-            std: vb.get_with_hints(dim, "std", Init::Const(1.0))?,
+            mean: constant(&vb, dim, "mean", Init::Const(0.0))?,
+            std: constant(&vb, dim, "std", Init::Const(1.0))?,
         })
     }
 
@@ -611,6 +641,58 @@ impl FusionHead {
             depth_dim: cfg.depth_dim,
             embedding_dim: cfg.embedding_dim,
         })
+    }
+
+    /// The head with its trained weights detached: the same function of the
+    /// same storage (the optimiser's in-place updates reach it), but a
+    /// forward through it records no autograd graph, so validation pays for
+    /// no graph nodes it never differentiates. Same bits as [`Self::forward`].
+    pub fn detached(&self) -> Self {
+        let head = match &self.head {
+            Head::Conditional {
+                fc1,
+                fc2,
+                activation,
+            } => Head::Conditional {
+                fc1: detached(fc1),
+                fc2: detached(fc2),
+                activation: *activation,
+            },
+            Head::Multiplier { depth, embedding } => Head::Multiplier {
+                depth: detached(depth),
+                embedding: detached(embedding),
+            },
+            Head::Naive => Head::Naive,
+            Head::RgbOnly => Head::RgbOnly,
+            Head::WeightedSum {
+                depth,
+                embedding,
+                gate,
+            } => Head::WeightedSum {
+                depth: detached(depth),
+                embedding: detached(embedding),
+                gate: detached(gate),
+            },
+            Head::HealthConditional {
+                fc1,
+                fc2,
+                activation,
+                consts,
+            } => Head::HealthConditional {
+                fc1: detached(fc1),
+                fc2: detached(fc2),
+                activation: *activation,
+                consts: consts.clone(),
+            },
+        };
+        Self {
+            head,
+            control: self.control.detached(),
+            standardise: self.standardise.clone(),
+            certainty: self.certainty.as_ref().map(Control::detached),
+            depth_dim: self.depth_dim,
+            embedding_dim: self.embedding_dim,
+        }
     }
 
     /// Sets the standardisation constants in `varmap` (the head's own, from
@@ -797,6 +879,159 @@ impl FusionHead {
     /// Whether the head predicts a scale (`certainty = true`).
     pub fn has_certainty(&self) -> bool {
         self.certainty.is_some()
+    }
+
+    /// One training step of a `conditional` or `health-conditional` head
+    /// without candle's autograd ([`crate::ops::fusion_step`]): the batch's
+    /// loss (Huber of the steer, plus the Laplace NLL with certainty) and
+    /// each trained variable's gradient, paired with the variable's tensor.
+    /// The same function and gradients as [`Self::forward_with_probes`] and
+    /// `backward` (to float rounding); `None` for the other modes. With
+    /// `with_grads = false` the losses alone (validation; `grads` empty).
+    pub fn fused_step(
+        &self,
+        depth: &Tensor,
+        embedding: &Tensor,
+        probes: Option<&Tensor>,
+        target: &[f32],
+        with_grads: bool,
+    ) -> Result<Option<FusedStep>> {
+        use crate::ops::fusion_step::{step, Dense, StepInputs, StepWeights};
+        let (fc1, fc2, activation) = match &self.head {
+            Head::Conditional {
+                fc1,
+                fc2,
+                activation,
+            }
+            | Head::HealthConditional {
+                fc1,
+                fc2,
+                activation,
+                ..
+            } => (fc1, fc2, *activation),
+            _ => return Ok(None),
+        };
+        let (b, nd) = depth.dims2()?;
+        let (be, ne) = embedding.dims2()?;
+        if nd != self.depth_dim || ne != self.embedding_dim || b != be || target.len() != b {
+            bail!(
+                "fusion head: expected depth [B, {}], embedding [B, {}] and B targets, got {:?}, {:?} and {}",
+                self.depth_dim,
+                self.embedding_dim,
+                depth.dims(),
+                embedding.dims(),
+                target.len()
+            )
+        }
+        // The constant part of the forward (gate, standardisation, health
+        // signals) through candle: nothing in it is trained, so it records
+        // no graph.
+        let (mut d, mut e, mut rgb_replaced) = (depth.clone(), embedding.clone(), None);
+        let mut h = None;
+        if let Head::HealthConditional { consts, .. } = &self.head {
+            let Some(probes) = probes else {
+                bail!("fusion head: a health-conditional head needs the producers' probes")
+            };
+            let mut q = probes.clone();
+            if let Some(g) = &consts.gate {
+                let (gd, ge, gq, _, replaced) = consts.apply_gate(g, depth, embedding, probes)?;
+                (d, e, q, rgb_replaced) = (gd, ge, gq, Some(replaced));
+            }
+            let signals = consts.signals(&d, &e, &q)?;
+            h = Some(
+                signals
+                    .clamp(-health::CLIP, health::CLIP)?
+                    .flatten_all()?
+                    .to_vec1::<f32>()?,
+            );
+        }
+        let (ds, es) = match &self.standardise {
+            Some((sd, se)) => (sd.forward(&d)?, se.forward(&e)?),
+            None => (d, e),
+        };
+        let features = Tensor::cat(&[&ds, &es], 1)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let fallback = match (self.fallback(), &rgb_replaced) {
+            (Some(fb), Some(replaced)) => Some((
+                replaced.flatten_all()?.to_vec1::<u8>()?,
+                fb.forward(depth)?.flatten_all()?.to_vec1::<f32>()?,
+            )),
+            _ => None,
+        };
+        // The trained weights, read in place.
+        let mut layers = vec![fc1, fc2, &self.control.fc1, &self.control.fc2];
+        if let Some(cert) = &self.certainty {
+            layers.extend([&cert.fc1, &cert.fc2]);
+        }
+        let mut tensors = Vec::with_capacity(2 * layers.len());
+        for l in &layers {
+            let Some(bias) = l.bias() else {
+                bail!("fusion head: a layer without bias")
+            };
+            tensors.push(l.weight().contiguous()?);
+            tensors.push(bias.contiguous()?);
+        }
+        let refs: Vec<&Tensor> = tensors.iter().collect();
+        let grads = crate::ops::cpu::with_f32_slices(&refs, "fusion step", |s| -> Result<_> {
+            let dense = |k: usize| -> Result<Dense> {
+                let (out, inp) = tensors[2 * k].dims2()?;
+                Ok(Dense {
+                    w: s[2 * k],
+                    b: s[2 * k + 1],
+                    inp,
+                    out,
+                })
+            };
+            let weights = StepWeights {
+                cond1: dense(0)?,
+                cond2: dense(1)?,
+                tanh: activation == CondActivation::Tanh,
+                control1: dense(2)?,
+                control2: dense(3)?,
+                certainty: match self.certainty {
+                    Some(_) => Some((dense(4)?, dense(5)?)),
+                    None => None,
+                },
+                log_scale_range: (LOG_SCALE_RANGE.0 as f32, LOG_SCALE_RANGE.1 as f32),
+            };
+            let inputs = StepInputs {
+                rows: b,
+                features: &features,
+                health: h.as_deref(),
+                fallback: fallback.as_ref().map(|(m, s)| (m.as_slice(), s.as_slice())),
+                target,
+            };
+            Ok(step(&weights, &inputs, with_grads))
+        })??;
+        let (loss, huber, nll) = (grads.loss, grads.huber, grads.nll);
+        if !grads.with_grads {
+            return Ok(Some(FusedStep {
+                loss,
+                huber,
+                nll,
+                grads: Vec::new(),
+            }));
+        }
+        let mut parts = vec![grads.cond1, grads.cond2, grads.control1, grads.control2];
+        if let Some((g1, g2)) = grads.certainty {
+            parts.extend([g1, g2]);
+        }
+        let dev = depth.device();
+        let mut out = Vec::with_capacity(2 * parts.len());
+        for (l, g) in layers.iter().zip(parts) {
+            let w = l.weight();
+            out.push((w.clone(), Tensor::from_vec(g.w, w.shape(), dev)?));
+            if let Some(bias) = l.bias() {
+                out.push((bias.clone(), Tensor::from_vec(g.b, bias.shape(), dev)?));
+            }
+        }
+        Ok(Some(FusedStep {
+            loss,
+            huber,
+            nll,
+            grads: out,
+        }))
     }
 
     /// Steering only: `([B, 5], [B, 64]) -> [B, 1]`.

@@ -10,6 +10,8 @@
 //! - [`entropy`]: the seg decoder's per-pixel class entropy (the RGB health
 //!   probe) in one pass, bit-identical to candle's ops.
 //!
+//! - [`fusion_step`]: the conditional fusion heads' training step (forward,
+//!   loss and gradients) in plain loops, without candle's per-op dispatch.
 //! - [`adamw`]: the optimiser's fused in-place moment and weight updates.
 //! - [`peak`]: the FMA loop that measures the machine's FP32 peak (the
 //!   roofline of `crate::bench::roofline`).
@@ -27,6 +29,7 @@ pub mod conv_transpose2d;
 pub mod cpu;
 pub mod cross_entropy;
 pub mod entropy;
+pub mod fusion_step;
 pub mod gemm;
 pub mod im2col;
 pub mod maxpool;

@@ -37,6 +37,7 @@ use crate::features::injection::{training_slots, TrainingSlots};
 use crate::features::store;
 use crate::models::{build_initialised, fusion, DepthNet, FusionHead, SegNet};
 use crate::train::epoch::{BatchLoss, STREAM_INIT};
+use crate::train::gradients::GradientMap;
 use crate::train::loss::laplace_nll;
 use crate::train::{
     huber, split_for_training, AdamW, FailureInjector, RgbFailureKind, Task, Validation,
@@ -149,6 +150,12 @@ pub const VAL_CORRUPTED: &str = "corrupted";
 
 struct FusionTask<'a> {
     head: &'a FusionHead,
+    /// `head` detached: validation records no autograd graph (same bits).
+    val_head: FusionHead,
+    /// Train with the head's fused step (`FusionHead::fused_step`) where its
+    /// mode has one; `FUSION_HEAD_STEP=candle` keeps candle's autograd (the
+    /// reference).
+    fused: bool,
     bank: &'a SensorBank,
     slots: &'a TrainingSlots,
     episode: &'a [usize],
@@ -172,13 +179,11 @@ struct Losses {
 }
 
 impl FusionTask<'_> {
-    fn loss(&mut self, pairs: &[(Pick, Pick)], targets: &[usize]) -> Result<Losses> {
+    fn loss(&self, head: &FusionHead, pairs: &[(Pick, Pick)], targets: &[usize]) -> Result<Losses> {
         let x = self.bank.batch(pairs, &self.dev)?; // [B, 5], [B, 64], [B, 3]
         let y: Vec<f32> = targets.iter().map(|&i| self.steer[i]).collect();
         let y = Tensor::from_vec(y, (targets.len(), 1), &self.dev)?; // [B, 1]
-        let out = self
-            .head
-            .forward_with_probes(&x.depth, &x.embedding, x.probes.as_ref())?;
+        let out = head.forward_with_probes(&x.depth, &x.embedding, x.probes.as_ref())?;
         let nll = match &out.log_scale {
             Some(s) => Some(laplace_nll(&out.steer.detach(), s, &y)?),
             None => None,
@@ -188,6 +193,33 @@ impl FusionTask<'_> {
             nll,
             multipliers: out.multipliers,
         })
+    }
+}
+
+impl FusionTask<'_> {
+    /// A validation batch's Huber loss, NLL and multipliers: the fused
+    /// forward where the head has one, else candle's graph-free forward.
+    fn val_losses(
+        &self,
+        pairs: &[(Pick, Pick)],
+        targets: &[usize],
+    ) -> Result<(f32, Option<f32>, Option<Tensor>)> {
+        if self.fused {
+            let x = self.bank.batch(pairs, &self.dev)?;
+            let y: Vec<f32> = targets.iter().map(|&i| self.steer[i]).collect();
+            let step =
+                self.head
+                    .fused_step(&x.depth, &x.embedding, x.probes.as_ref(), &y, false)?;
+            if let Some(step) = step {
+                return Ok((step.huber, step.nll, None));
+            }
+        }
+        let losses = self.loss(&self.val_head, pairs, targets)?;
+        let nll = match losses.nll {
+            Some(nll) => Some(nll.to_scalar::<f32>()?),
+            None => None,
+        };
+        Ok((losses.huber.to_scalar::<f32>()?, nll, losses.multipliers))
     }
 }
 
@@ -206,7 +238,24 @@ impl Task for FusionTask<'_> {
             );
             targets.push(i);
         }
-        let l = self.loss(&pairs, &targets)?;
+        if self.fused {
+            let x = self.bank.batch(&pairs, &self.dev)?;
+            let y: Vec<f32> = targets.iter().map(|&i| self.steer[i]).collect();
+            let step = self
+                .head
+                .fused_step(&x.depth, &x.embedding, x.probes.as_ref(), &y, true)?;
+            if let Some(step) = step {
+                let mut grads = GradientMap::new();
+                for (var, g) in step.grads {
+                    grads.insert(&var, g);
+                }
+                return Ok(BatchLoss::Computed {
+                    loss: step.loss,
+                    grads,
+                });
+            }
+        }
+        let l = self.loss(self.head, &pairs, &targets)?;
         Ok(match l.nll {
             Some(nll) => (l.huber + nll)?,
             None => l.huber,
@@ -247,13 +296,11 @@ impl Task for FusionTask<'_> {
                     })
                     .collect();
                 let targets: Vec<usize> = chunk.iter().map(|&k| self.val[k]).collect();
-                let losses = self.loss(&pairs, &targets)?;
-                let (l, m) = (losses.huber, losses.multipliers);
-                if let Some(nll) = losses.nll {
-                    nll_sum +=
-                        self.mix[c] * f64::from(nll.to_scalar::<f32>()?) * chunk.len() as f64;
+                let (l, nll, m) = self.val_losses(&pairs, &targets)?;
+                if let Some(nll) = nll {
+                    nll_sum += self.mix[c] * f64::from(nll) * chunk.len() as f64;
                 }
-                sum += f64::from(l.to_scalar::<f32>()?) * chunk.len() as f64;
+                sum += f64::from(l) * chunk.len() as f64;
                 if let Some(m) = m {
                     let s = m.sum(0)?.to_vec1::<f32>()?; // [B, 2] -> [2]
                     msum[0] += f64::from(s[0]);
@@ -287,6 +334,21 @@ impl Task for FusionTask<'_> {
         })
     }
 }
+
+/// `FUSION_HEAD_STEP`: `fused` (default) or `candle`.
+fn fused_step_from_env() -> Result<bool> {
+    match std::env::var(HEAD_STEP_ENV).ok().as_deref() {
+        None | Some("") | Some("fused") => Ok(true),
+        Some("candle") => Ok(false),
+        Some(other) => Err(Error::invalid(
+            format!("${HEAD_STEP_ENV}"),
+            format!("{other:?}: expected fused or candle (environment variable)"),
+        )),
+    }
+}
+
+/// Environment variable choosing the heads' training step.
+pub const HEAD_STEP_ENV: &str = "FUSION_HEAD_STEP";
 
 /// Weights of (both, depth only, RGB only, swapped, corrupted) in the
 /// validation loss: the training mixture of the failure config.
@@ -693,6 +755,8 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
     let mix = mixture(&injector);
     let mut task = FusionTask {
         head: &head,
+        val_head: head.detached(),
+        fused: fused_step_from_env()?,
         bank: &bank,
         slots: &slots,
         episode: &images.episode,
