@@ -9,6 +9,7 @@ use super::report::{CellResult, LatencyResult, Stage, ThreadRun};
 use super::timing::measure;
 use super::BenchOptions;
 use crate::error::{Error, Result};
+use crate::features::bank::{probe_rows, rgb_probes};
 use crate::models::{
     build_initialised, DepthNet, DepthNetConfig, FusionConfig, FusionHead, SegNet, SegNetConfig,
 };
@@ -213,18 +214,18 @@ impl HealthModels {
     /// invalid and far fractions), as features::bank computes them.
     pub fn inputs(&self, rgb: &Tensor, depth: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
         // [B, 3, 128, 128] -> [B, 64] and [B * 97] (entropy, appearance statistics)
-        let (e, q_rgb) = crate::features::bank::rgb_probes(&self.seg, rgb)?;
+        let (e, q_rgb) = rgb_probes(&self.seg, rgb)?;
         let d = self.depth.features(depth)?; // [B, 1, 128, 128] -> [B, 5]
-        let b = d.dim(0)?;
         let maps = depth.flatten_from(1)?.to_vec2::<f32>()?;
-        let nr = q_rgb.len() / b.max(1);
-        let mut q = Vec::with_capacity(q_rgb.len() + 2 * b);
-        for (row, map) in q_rgb.chunks(nr).zip(&maps) {
-            q.extend_from_slice(row);
-            q.extend(crate::models::health::depth_probes(map));
-        }
-        let n = q.len() / b.max(1);
-        Ok((d, e, Tensor::from_vec(q, (b, n), &Device::Cpu)?))
+        let q_depth: Vec<[f32; 2]> = maps
+            .iter()
+            .map(|m| crate::models::health::depth_probes(m))
+            .collect();
+        let rows = q_rgb
+            .chunks(crate::models::health::RGB_PROBES)
+            .zip(&q_depth)
+            .map(|(rgb, depth)| (rgb, depth.as_slice()));
+        Ok((d, e, probe_rows(rows, &Device::Cpu)?))
     }
 }
 

@@ -15,6 +15,7 @@ use candle_core::{DType, Device, Tensor};
 use super::artifacts::{check_stage, load_producers, read_head};
 use crate::data::Images;
 use crate::error::{Error, Result};
+use crate::features::bank::{probe_rows, rgb_probes};
 use crate::models::{DepthNet, FusionHead, FusionMode, SegNet};
 
 /// Which sensors a request blanks (the paper's failed sensor: all-zero input).
@@ -94,56 +95,55 @@ impl<'a> FrameSteerer<'a> {
         }
     }
 
+    /// The depth producer's output on `images`' frame, or the blank map's.
     fn depth_output(&mut self, images: &Images) -> Result<SensorOutput> {
-        if let Some(out) = &self.blanked_depth {
-            return Ok(out.clone());
-        }
-        let dev = Device::Cpu;
-        let side = images.side;
-        let input = if self.blank.depth {
-            Tensor::zeros((1, 1, side, side), DType::F32, &dev)?
-        } else {
-            images.depth_batch(&[0], &mut self.depth_buf, &dev)?
-        };
-        let features = self.depth.features(&input)?; // [1, 5]
-        let probes = if self.head.needs_probes() {
-            // The health head's probes, as features::bank computes them.
-            let map = input.flatten_all()?.to_vec1::<f32>()?;
-            Some(crate::models::health::depth_probes(&map).to_vec())
-        } else {
-            None
-        };
-        let out = SensorOutput { features, probes };
-        if self.blank.depth {
-            self.blanked_depth = Some(out.clone());
-        }
-        Ok(out)
+        let (net, blank, probes) = (self.depth, self.blank.depth, self.head.needs_probes());
+        let buf = &mut self.depth_buf;
+        once_if_blanked(&mut self.blanked_depth, blank, || {
+            let side = images.side;
+            let input = if blank {
+                Tensor::zeros((1, 1, side, side), DType::F32, &Device::Cpu)?
+            } else {
+                images.depth_batch(&[0], buf, &Device::Cpu)?
+            };
+            let features = net.features(&input)?; // [1, 5]
+            let probes = if probes {
+                // The health head's probes, as features::bank computes them.
+                let map = input.flatten_all()?.to_vec1::<f32>()?;
+                Some(crate::models::health::depth_probes(&map).to_vec())
+            } else {
+                None
+            };
+            Ok(SensorOutput { features, probes })
+        })
     }
 
+    /// The seg encoder's output on `images`' frame, or the blank image's.
     fn rgb_output(&mut self, images: &Images) -> Result<SensorOutput> {
-        if let Some(out) = &self.blanked_rgb {
-            return Ok(out.clone());
-        }
-        let dev = Device::Cpu;
-        let side = images.side;
-        let input = if self.blank.rgb {
-            Tensor::zeros((1, 3, side, side), DType::F32, &dev)?
-        } else {
-            images.rgb_batch(&[0], &mut self.rgb_buf, &dev)?
-        };
-        let (features, probes) = if self.head.needs_probes() {
-            // The entropy and appearance probes, as features::bank computes them.
-            let (e, q) = crate::features::bank::rgb_probes(self.seg, &input)?; // [1, 64], [RGB_PROBES]
-            (e, Some(q))
-        } else {
-            // [1, 64], as fusion-train's and evaluate's feature cache.
-            (self.seg.embed(&input)?, None)
-        };
-        let out = SensorOutput { features, probes };
-        if self.blank.rgb {
-            self.blanked_rgb = Some(out.clone());
-        }
-        Ok(out)
+        let (net, blank, probes) = (self.seg, self.blank.rgb, self.head.needs_probes());
+        let buf = &mut self.rgb_buf;
+        once_if_blanked(&mut self.blanked_rgb, blank, || {
+            let side = images.side;
+            let input = if blank {
+                Tensor::zeros((1, 3, side, side), DType::F32, &Device::Cpu)?
+            } else {
+                images.rgb_batch(&[0], buf, &Device::Cpu)?
+            };
+            Ok(if probes {
+                // The entropy and appearance probes, as features::bank computes them.
+                let (features, q) = rgb_probes(net, &input)?; // [1, 64], [RGB_PROBES]
+                SensorOutput {
+                    features,
+                    probes: Some(q),
+                }
+            } else {
+                // [1, 64], as fusion-train's and evaluate's feature cache.
+                SensorOutput {
+                    features: net.embed(&input)?,
+                    probes: None,
+                }
+            })
+        })
     }
 
     /// The policy's output on the single sample of `images`.
@@ -151,11 +151,10 @@ impl<'a> FrameSteerer<'a> {
         let d = self.depth_output(images)?;
         let e = self.rgb_output(images)?;
         let probes = match (&e.probes, &d.probes) {
-            (Some(rgb), Some(depth)) => {
-                let q: Vec<f32> = rgb.iter().chain(depth).copied().collect();
-                let n = q.len();
-                Some(Tensor::from_vec(q, (1, n), &Device::Cpu)?)
-            }
+            (Some(rgb), Some(depth)) => Some(probe_rows(
+                [(rgb.as_slice(), depth.as_slice())],
+                &Device::Cpu,
+            )?),
             _ => None,
         };
         let out = self
@@ -181,6 +180,23 @@ impl<'a> FrameSteerer<'a> {
             conditional: row(out.conditional)?,
         })
     }
+}
+
+/// `compute`'s output; for a blanked sensor, whose input is the same zeros on
+/// every frame, the one computed on the first frame, kept in `cache`.
+fn once_if_blanked(
+    cache: &mut Option<SensorOutput>,
+    blanked: bool,
+    compute: impl FnOnce() -> Result<SensorOutput>,
+) -> Result<SensorOutput> {
+    if let Some(out) = cache {
+        return Ok(out.clone());
+    }
+    let out = compute()?;
+    if blanked {
+        *cache = Some(out.clone());
+    }
+    Ok(out)
 }
 
 /// A file the policy was built from.

@@ -197,6 +197,31 @@ pub fn rgb_probes(seg: &SegNet, x: &Tensor) -> Result<(Tensor, Vec<f32>)> {
     Ok((e, q))
 }
 
+/// The head's probe input `[B, RGB_PROBES + DEPTH_PROBES]` of `rows`, one
+/// `(RGB probes, depth probes)` pair per row: the RGB probes, then the depth
+/// probes. The one layout of a probe row, for the bank, the policy server
+/// and the bench.
+pub fn probe_rows<'a>(
+    rows: impl IntoIterator<Item = (&'a [f32], &'a [f32])>,
+    dev: &Device,
+) -> Result<Tensor> {
+    let mut q = Vec::new();
+    let mut b = 0;
+    for (rgb, depth) in rows {
+        if rgb.len() != RGB_PROBES || depth.len() != DEPTH_PROBES {
+            return Err(Error::Compute(format!(
+                "a probe row needs {RGB_PROBES} RGB and {DEPTH_PROBES} depth probes, got {} and {}",
+                rgb.len(),
+                depth.len()
+            )));
+        }
+        q.extend_from_slice(rgb);
+        q.extend_from_slice(depth);
+        b += 1;
+    }
+    Ok(Tensor::from_vec(q, (b, RGB_PROBES + DEPTH_PROBES), dev)?)
+}
+
 /// Samples per step of the corrupted-image pipeline (bounds memory: the
 /// corrupted images of one step are held at once).
 const STEP: usize = 512;
@@ -424,19 +449,19 @@ impl SensorBank {
         let (dd, de) = (self.depth.dim, self.rgb.dim);
         let mut d = Vec::with_capacity(pairs.len() * dd);
         let mut e = Vec::with_capacity(pairs.len() * de);
-        let mut q = Vec::new();
         for &(dp, ep) in pairs {
-            let (di, ei) = (self.index(dp), self.index(ep));
-            d.extend_from_slice(self.depth.row(di));
-            e.extend_from_slice(self.rgb.row(ei));
-            if self.has_probes() {
-                q.extend_from_slice(self.rgb.probe(ei));
-                q.extend_from_slice(self.depth.probe(di));
-            }
+            d.extend_from_slice(self.depth.row(self.index(dp)));
+            e.extend_from_slice(self.rgb.row(self.index(ep)));
         }
         let b = pairs.len();
         let probes = if self.has_probes() {
-            Some(Tensor::from_vec(q, (b, RGB_PROBES + DEPTH_PROBES), dev)?)
+            let rows = pairs.iter().map(|&(dp, ep)| {
+                (
+                    self.rgb.probe(self.index(ep)),
+                    self.depth.probe(self.index(dp)),
+                )
+            });
+            Some(probe_rows(rows, dev)?)
         } else {
             None
         };
