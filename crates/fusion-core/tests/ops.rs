@@ -384,13 +384,23 @@ fn pixel_cross_entropy_kernels_reject_bad_arguments_alike() {
     }
 }
 
-/// The fused per-pixel entropy gives the health probe's exact bits
-/// (`models::health::mean_entropy`, the candle definition), on a trained-like
-/// range of logits, a strip-crossing plane size, ties, and more classes than
-/// the kernel's stack buffer.
+/// The fused per-pixel entropy gives the health probe of the candle
+/// definition (`models::health::mean_entropy`) to within float noise (its
+/// `exp` is `ops::exp`'s, within 2 ulp of glibc's), on a trained-like range
+/// of logits, a strip-crossing plane size, ties, and more classes than the
+/// kernel's stack buffer.
 #[test]
-fn fused_mean_entropy_is_bit_identical_to_the_candle_definition() {
+fn fused_mean_entropy_matches_the_candle_definition() {
     use fusion_core::models::health::mean_entropy;
+    let close = |ours: &[f32], def: &[f32], what: &str| {
+        assert_eq!(ours.len(), def.len());
+        for (a, b) in ours.iter().zip(def) {
+            assert!(
+                (a - b).abs() <= 1e-5 * (1.0 + b.abs()),
+                "{what}: {a} against {b}"
+            );
+        }
+    };
     let mut rng = Rng::new(11);
     for (shape, scale) in [
         ([3, 8, 16, 16], 4.0),
@@ -400,15 +410,17 @@ fn fused_mean_entropy_is_bit_identical_to_the_candle_definition() {
     ] {
         let x = randn(&mut rng, &shape, scale);
         let ours = fusion_core::ops::entropy::mean_entropy(&x).unwrap();
-        let def = mean_entropy(&x).unwrap();
-        let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
-        assert_eq!(bits(&ours), bits(&def), "{shape:?} x {scale}");
+        close(
+            &ours,
+            &mean_entropy(&x).unwrap(),
+            &format!("{shape:?} x {scale}"),
+        );
     }
     // Equal logits (ties in the max, entropy ln C) and a non-contiguous input.
     let flat = Tensor::zeros((2, 8, 4, 4), DType::F32, &Device::Cpu).unwrap();
     let t = randn(&mut rng, &[2, 8, 6, 5], 3.0).transpose(2, 3).unwrap();
     for x in [flat, t] {
         let ours = fusion_core::ops::entropy::mean_entropy(&x).unwrap();
-        assert_eq!(ours, mean_entropy(&x).unwrap());
+        close(&ours, &mean_entropy(&x).unwrap(), "ties / transposed");
     }
 }

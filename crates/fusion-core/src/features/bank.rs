@@ -186,7 +186,8 @@ pub fn rgb_probes(seg: &SegNet, x: &Tensor) -> Result<(Tensor, Vec<f32>)> {
             stats.dims()
         )));
     }
-    // [B, C, H, W] -> [B]: models::health::mean_entropy's bits in one pass.
+    // [B, C, H, W] -> [B]: models::health::mean_entropy in one pass, with a
+    // vectorised exp (ops::entropy).
     let entropy = crate::ops::entropy::mean_entropy(&seg.decode(&e)?.detach())?;
     let stats = stats.to_vec2::<f32>()?;
     let mut q = Vec::with_capacity(b * RGB_PROBES);

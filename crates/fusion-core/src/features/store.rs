@@ -40,7 +40,8 @@ use crate::error::{Error, Result};
 
 /// Layout version of the bank file; bump it when a corruption's code or
 /// the probes change what a row holds.
-pub const BANK_VERSION: &str = "2";
+/// 3: the entropy probe's vectorised `exp` (ops::exp) moved its last bits.
+pub const BANK_VERSION: &str = "3";
 const KEY_KEY: &str = "fusion.bank.key";
 const KEY_N: &str = "fusion.bank.n";
 const KEY_RGB_SLOTS: &str = "fusion.bank.rgb_slots";

@@ -9,14 +9,18 @@
 //! it took about as long as the seg network itself. [`pixel_entropy`] does the
 //! same float operations in the same order per pixel (max, `x - max`, `exp`,
 //! the class sum from 0, `ln`, `x - max - ln`, `exp(logp) * logp`, the class
-//! sum from 0, the negation), so its result is bit-identical; the mean over
-//! the pixels stays candle's (`Tensor::mean`, whose lane-wise sum we do not
-//! copy). Tested against the definition in `tests/ops.rs`.
+//! sum from 0, the negation), with one difference: `exp` is
+//! [`super::exp`]'s vectorised one (glibc's scalar `expf` was 11% of a bank
+//! build), within 2 ulp of `f32::exp`, so the result is within float noise
+//! of the definition, not its bits. The mean over the pixels stays candle's
+//! (`Tensor::mean`). Tested against the definition in `tests/ops.rs`.
 
 use candle_core::{bail, Device, Result, Tensor};
 use rayon::prelude::*;
 
 use super::cpu::with_f32_slices;
+use super::exp::exp;
+use super::simd::avx_fn;
 
 /// Per-pixel entropy (nats) of the class softmax of f32 CPU `logits`
 /// `[B, C, H, W]`: `[B, H * W]`. Samples run in parallel, each on its own.
@@ -36,60 +40,62 @@ pub fn pixel_entropy(logits: &Tensor) -> Result<Tensor> {
     Tensor::from_vec(out, (b, px), &Device::Cpu)
 }
 
-/// The mean per-pixel entropy of each sample of `logits`: `[B]`, equal to
-/// `models::health::mean_entropy` bit for bit.
+/// The mean per-pixel entropy of each sample of `logits`: `[B]`, within
+/// float noise of `models::health::mean_entropy` (see the module docs).
 pub fn mean_entropy(logits: &Tensor) -> Result<Vec<f32>> {
     pixel_entropy(logits)?.mean(1)?.to_vec1::<f32>()
 }
 
-/// One sample: `x` is `[C, px]`, `dst` `[px]`.
-fn sample_entropy(x: &[f32], c: usize, px: usize, dst: &mut [f32]) {
-    // Per-pixel class values of a strip of pixels at once, so the loops over
-    // a plane stay sequential in memory.
-    const STRIP: usize = 64;
-    let mut diff = [[0f32; STRIP]; 16];
-    let mut scratch = Vec::new();
-    let rows: &mut [[f32; STRIP]] = if c <= diff.len() {
-        &mut diff[..c]
-    } else {
-        scratch.resize(c, [0f32; STRIP]);
-        &mut scratch
-    };
-    for start in (0..px).step_by(STRIP) {
-        let n = STRIP.min(px - start);
-        // max over the classes, first value kept on ties (candle's fold).
-        let mut max = [0f32; STRIP];
-        max[..n].copy_from_slice(&x[start..start + n]);
-        for k in 1..c {
-            let plane = &x[k * px + start..k * px + start + n];
-            for (m, &v) in max[..n].iter_mut().zip(plane) {
-                if *m < v {
-                    *m = v;
+avx_fn! {
+    /// One sample: `x` is `[C, px]`, `dst` `[px]`.
+    fn sample_entropy(x: &[f32], c: usize, px: usize, dst: &mut [f32]) {
+        // Per-pixel class values of a strip of pixels at once, so the loops over
+        // a plane stay sequential in memory.
+        const STRIP: usize = 64;
+        let mut diff = [[0f32; STRIP]; 16];
+        let mut scratch = Vec::new();
+        let rows: &mut [[f32; STRIP]] = if c <= diff.len() {
+            &mut diff[..c]
+        } else {
+            scratch.resize(c, [0f32; STRIP]);
+            &mut scratch
+        };
+        for start in (0..px).step_by(STRIP) {
+            let n = STRIP.min(px - start);
+            // max over the classes, first value kept on ties (candle's fold).
+            let mut max = [0f32; STRIP];
+            max[..n].copy_from_slice(&x[start..start + n]);
+            for k in 1..c {
+                let plane = &x[k * px + start..k * px + start + n];
+                for (m, &v) in max[..n].iter_mut().zip(plane) {
+                    if *m < v {
+                        *m = v;
+                    }
                 }
             }
-        }
-        let mut sum = [0f32; STRIP];
-        for (k, row) in rows.iter_mut().enumerate() {
-            let plane = &x[k * px + start..k * px + start + n];
-            for j in 0..n {
-                let d = plane[j] - max[j];
-                row[j] = d;
-                sum[j] += d.exp();
+            let mut sum = [0f32; STRIP];
+            for (k, row) in rows.iter_mut().enumerate() {
+                let plane = &x[k * px + start..k * px + start + n];
+                for j in 0..n {
+                    let d = plane[j] - max[j];
+                    row[j] = d;
+                    sum[j] += exp(d);
+                }
             }
-        }
-        let mut ln = [0f32; STRIP];
-        for j in 0..n {
-            ln[j] = sum[j].ln();
-        }
-        let mut ent = [0f32; STRIP];
-        for row in rows.iter() {
+            let mut ln = [0f32; STRIP];
             for j in 0..n {
-                let logp = row[j] - ln[j];
-                ent[j] += logp.exp() * logp;
+                ln[j] = sum[j].ln();
             }
-        }
-        for j in 0..n {
-            dst[start + j] = -ent[j];
+            let mut ent = [0f32; STRIP];
+            for row in rows.iter() {
+                for j in 0..n {
+                    let logp = row[j] - ln[j];
+                    ent[j] += exp(logp) * logp;
+                }
+            }
+            for j in 0..n {
+                dst[start + j] = -ent[j];
+            }
         }
     }
 }

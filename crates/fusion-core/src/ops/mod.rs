@@ -8,7 +8,7 @@
 //! - [`cross_entropy`]: per-pixel softmax cross-entropy over `[B, C, H, W]`
 //!   and its gradient, each in one pass (`crate::train::pixel_cross_entropy`).
 //! - [`entropy`]: the seg decoder's per-pixel class entropy (the RGB health
-//!   probe) in one pass, bit-identical to candle's ops.
+//!   probe) in one pass, with [`exp`]'s vectorised `e^x`.
 //!
 //! - [`adamw`]: the optimiser's fused in-place moment and weight updates.
 //! - [`peak`]: the FMA loop that measures the machine's FP32 peak (the
@@ -27,6 +27,7 @@ pub mod conv_transpose2d;
 pub mod cpu;
 pub mod cross_entropy;
 pub mod entropy;
+pub mod exp;
 pub mod gemm;
 pub mod im2col;
 pub mod maxpool;

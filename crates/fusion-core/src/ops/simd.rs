@@ -42,6 +42,52 @@ macro_rules! avx512_fn {
 
 pub(crate) use avx512_fn;
 
+/// [`avx512_fn!`] with a third copy compiled for AVX2, picked on CPUs with
+/// AVX2 but not AVX-512F (the project's 2-core development machine): for
+/// loops whose baseline copy is slow enough to matter there (the entropy
+/// probe's `exp`, [`super::exp`]). AVX2 does not imply FMA and Rust never
+/// contracts `a * b + c`, so all three copies give the same bits.
+macro_rules! avx_fn {
+    (
+        $(#[$meta:meta])*
+        $vis:vis fn $name:ident ($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)?
+        $body:block
+    ) => {
+        $(#[$meta])*
+        $vis fn $name ($($arg: $ty),*) $(-> $ret)? {
+            #[inline(always)]
+            fn portable ($($arg: $ty),*) $(-> $ret)? $body
+
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx512f")]
+            fn avx512 ($($arg: $ty),*) $(-> $ret)? {
+                portable($($arg),*)
+            }
+
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2")]
+            fn avx2 ($($arg: $ty),*) $(-> $ret)? {
+                portable($($arg),*)
+            }
+
+            #[cfg(target_arch = "x86_64")]
+            if $crate::ops::simd::avx512_allowed() {
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: `avx512` only needs AVX-512F, which the CPU has.
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: `avx2` only needs AVX2, which the CPU has.
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            portable($($arg),*)
+        }
+    };
+}
+
+pub(crate) use avx_fn;
+
 /// Tests set this to run the portable copies on an AVX-512 machine too (both
 /// copies give the same bits, so other tests running meanwhile are unaffected).
 #[cfg(test)]
