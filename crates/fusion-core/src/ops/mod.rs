@@ -10,7 +10,7 @@
 //! - [`cross_entropy`]: per-pixel softmax cross-entropy over `[B, C, H, W]`
 //!   and its gradient, each in one pass (`crate::train::pixel_cross_entropy`).
 //! - [`entropy`]: the seg decoder's per-pixel class entropy (the RGB health
-//!   probe) in one pass, bit-identical to candle's ops.
+//!   probe) in one pass, with [`exp`]'s vectorised `e^x`.
 //!
 //! - [`fusion_step`]: the conditional fusion heads' training step (forward,
 //!   loss and gradients) in plain loops, without candle's per-op dispatch.
@@ -32,6 +32,7 @@ pub mod cpu;
 pub mod cross_entropy;
 pub mod dense;
 pub mod entropy;
+pub mod exp;
 pub mod fusion_step;
 pub mod gemm;
 pub mod im2col;
