@@ -5,7 +5,7 @@
 //! - [`conv2d`], [`conv_transpose2d`]: convolution and transposed convolution
 //!   with bias and fused ReLU, forward and backward, lowered to a GEMM
 //!   ([`im2col`], [`gemm`]); f32 on the CPU, candle's stock ops elsewhere.
-//! - [`dense`]: a dense layer's inference forward through [`gemm`], whose
+//! - [`dense`]: a dense layer whose forward goes through [`gemm`], whose
 //!   inner dimension is cut into fixed pieces (the same bits on every CPU).
 //! - [`cross_entropy`]: per-pixel softmax cross-entropy over `[B, C, H, W]`
 //!   and its gradient, each in one pass (`crate::train::pixel_cross_entropy`).
