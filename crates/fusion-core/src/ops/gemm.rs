@@ -1,16 +1,18 @@
 //! A bounds-checked f32 matrix product on top of the `gemm` crate (candle's own
 //! matmul backend), used by the convolution kernels.
 //!
-//! The same product gives the same bits on every x86-64 CPU with AVX2 and
-//! FMA (docs/performance.md, "Same bits on every CPU"): `gemm` is built
-//! without its `x86-v4` feature (workspace `Cargo.toml`), so it runs its
-//! FMA/AVX2 micro-kernels on AVX-512 CPUs too (its AVX-512 ones order the
-//! sums otherwise), and [`matmul`] never hands it an inner dimension it would
-//! cut by the CPU's cache size ([`MAX_DEPTH`]). The kernels call it single-threaded: the convolutions split the
-//! batch over rayon's threads instead (`super::cpu::par_ranges_mut`), which
-//! suits their many small products. Giving a batch-1 sample's products the
-//! spare thread (`gemm`'s own split, removed in session 3) made 2-thread
-//! inference slower, not faster (wake-ups cost more than the split saved).
+//! The same product is meant to give the same bits on every x86-64 CPU with
+//! AVX2 and FMA (docs/performance.md, "Same bits on every CPU"): `gemm` is
+//! built without its `x86-v4` feature (workspace `Cargo.toml`), so it runs
+//! its FMA/AVX2 micro-kernels on AVX-512 CPUs too (its AVX-512 ones are other
+//! code, never shown to give the same bits), and [`matmul`] never hands it an
+//! inner dimension it would cut by the CPU's cache size ([`MAX_DEPTH`]).
+//!
+//! The kernels call it single-threaded: the convolutions split the batch
+//! over rayon's threads instead (`super::cpu::par_ranges_mut`), which suits
+//! their many small products. Giving a batch-1 sample's products the spare
+//! thread (`gemm`'s own split, removed in session 3) made 2-thread inference
+//! slower, not faster (wake-ups cost more than the split saved).
 
 /// A read-only matrix view over a contiguous buffer: element `(i, j)` is
 /// `data[i * rs + j * cs]`. Built only through [`Mat::rows`] and [`Mat::cols`],
