@@ -176,9 +176,21 @@ class Stats(nn.Module):
         return torch.log1p(d2 / x.shape[1])
 
 
+class Cross(Stats):
+    """The cross-sensor residual d - (e W^T + b) and its Gaussian (health.cross.*)."""
+
+    def __init__(self, depth_dim, embedding_dim):
+        super().__init__(depth_dim)
+        self.register_buffer("weight", torch.zeros(depth_dim, embedding_dim))
+        self.register_buffer("bias", torch.zeros(depth_dim))
+
+    def log_distance(self, d, e):
+        return super().log_distance(d - (e @ self.weight.t() + self.bias))
+
+
 APPEARANCE_DIM = 2 * (16 + 32)  # models/health.rs
 RGB_PROBES = 1 + APPEARANCE_DIM  # seg entropy, appearance statistics
-N_SIGNALS = 6
+N_SIGNALS = 7
 
 
 class GateSide(nn.Module):
@@ -203,15 +215,18 @@ class Health(nn.Module):
         super().__init__()
         self.embedding, self.depth = Stats(embedding_dim), Stats(depth_dim)
         self.appearance = Stats(APPEARANCE_DIM)
+        self.cross = Cross(depth_dim, embedding_dim)
         self.signals = Standardise(N_SIGNALS)
         self.gate = Gate(depth_dim, embedding_dim)
 
     def standardised(self, d, e, q):
-        """[B, 6]: rgb_mahalanobis, seg_entropy, rgb_appearance, depth_mahalanobis,
-        depth_invalid, depth_far; probes q [B, 99]: entropy, appearance, invalid, far."""
+        """[B, 7]: rgb_mahalanobis, seg_entropy, rgb_appearance, depth_mahalanobis,
+        depth_invalid, depth_far, cross_sensor; probes q [B, 99]: entropy,
+        appearance, invalid, far."""
         raw = torch.cat([self.embedding.log_distance(e), q[:, :1],
                          self.appearance.log_distance(q[:, 1:RGB_PROBES]),
-                         self.depth.log_distance(d), q[:, RGB_PROBES:]], 1)
+                         self.depth.log_distance(d), q[:, RGB_PROBES:],
+                         self.cross.log_distance(d, e)], 1)
         return self.signals(raw)
 
 
@@ -233,7 +248,7 @@ class HealthHead(nn.Module):
         signal) minus its threshold; > 0: gated."""
         g = self.health.gate
         h = self.health.standardised(d, e, q)
-        return torch.cat([h[:, 3:].amax(1, keepdim=True) - g.depth.threshold,
+        return torch.cat([h[:, 3:6].amax(1, keepdim=True) - g.depth.threshold,
                           h[:, :3].amax(1, keepdim=True) - g.rgb.threshold], 1)
 
     def forward(self, d, e, q):

@@ -715,9 +715,9 @@ fn health_head_stores_its_fit_and_trains_with_corruptions() {
     let file = run_dir.join("fusion.safetensors");
     let names = tensor_list(&file);
     for want in [
-        "certainty.fc1.weight [10, 79]",
+        "certainty.fc1.weight [10, 80]",
         "certainty.fc2.weight [1, 10]",
-        "conditional.fc1.weight [10, 75]",
+        "conditional.fc1.weight [10, 76]",
         "conditional.fc2.weight [4, 10]",
         "control.fc1.weight [10, 73]",
         "health.appearance.mean [96]",
@@ -726,8 +726,12 @@ fn health_head_stores_its_fit_and_trains_with_corruptions() {
         "health.depth.precision [5, 5]",
         "health.embedding.mean [64]",
         "health.embedding.precision [64, 64]",
-        "health.signals.mean [6]",
-        "health.signals.std [6]",
+        "health.cross.weight [5, 64]",
+        "health.cross.bias [5]",
+        "health.cross.mean [5]",
+        "health.cross.precision [5, 5]",
+        "health.signals.mean [7]",
+        "health.signals.std [7]",
     ] {
         assert!(names.iter().any(|n| n == want), "{want} not in {names:?}");
     }

@@ -341,6 +341,91 @@ fn flat(t: &Tensor) -> Vec<f32> {
 }
 
 #[test]
+fn the_cross_sensor_signal_sees_a_swapped_pair_and_matches_its_scalar_form() {
+    use fusion_core::models::health::{fit, CROSS_SIGNAL, N_SIGNALS};
+    // Depth features that the embedding predicts (d = A e + small noise),
+    // as two cameras on one scene: each sensor alone stays in distribution
+    // when the pairs are swapped, the pair does not.
+    let (n, de, dd) = (400, 64, 5);
+    let mut rng = Rng::new(21);
+    let e = flat(&randn(&mut rng, &[n, de], 1.0));
+    let a = flat(&randn(&mut rng, &[dd, de], 0.3));
+    let noise = flat(&randn(&mut rng, &[n, dd], 0.1));
+    let d: Vec<f32> = (0..n * dd)
+        .map(|i| {
+            let (r, k) = (i / dd, i % dd);
+            let p: f32 = (0..de).map(|j| a[k * de + j] * e[r * de + j]).sum();
+            p + noise[i]
+        })
+        .collect();
+    let (qv, q) = health_probes(&mut rng, n);
+    let (rgb_q, depth_q) = split_probes(&qv);
+    let rows: Vec<usize> = (0..n).collect();
+    let f = fit(&e, de, &d, dd, &rgb_q, &depth_q, &rows).unwrap();
+    let cfg = FusionConfig {
+        mode: FusionMode::HealthConditional,
+        cond_size: 3,
+        ..Default::default()
+    };
+    let (vm, head) = build(3, |vb| FusionHead::new(&cfg, vb));
+    head.set_health_fit(&vm, &f).unwrap();
+    let et = Tensor::from_slice(&e, (n, de), &Device::Cpu).unwrap();
+    let dt = Tensor::from_slice(&d, (n, dd), &Device::Cpu).unwrap();
+    let h = flat(
+        &head
+            .forward_with_probes(&dt, &et, Some(&q))
+            .unwrap()
+            .health
+            .unwrap(),
+    );
+    // The head's candle path is the fit's f64 path, standardised.
+    for r in [0, 17, n - 1] {
+        let raw = f.raw_signals(
+            &e[r * de..(r + 1) * de],
+            &d[r * dd..(r + 1) * dd],
+            &rgb_q[r * 97..(r + 1) * 97],
+            &depth_q[r * 2..(r + 1) * 2],
+        );
+        for k in 0..N_SIGNALS {
+            let want = (raw[k] as f32 - f.signals.mean[k]) / f.signals.std[k];
+            let got = h[r * N_SIGNALS + k];
+            assert!(
+                (got - want).abs() < 1e-3 * want.abs().max(1.0),
+                "row {r} signal {k}: {got} vs {want}"
+            );
+        }
+    }
+    // Each depth row paired with another row's embedding.
+    let shifted: Vec<f32> = (0..n)
+        .flat_map(|r| e[((r + 1) % n) * de..][..de].to_vec())
+        .collect();
+    let st = Tensor::from_slice(&shifted, (n, de), &Device::Cpu).unwrap();
+    let hs = flat(
+        &head
+            .forward_with_probes(&dt, &st, Some(&q))
+            .unwrap()
+            .health
+            .unwrap(),
+    );
+    let col = |v: &[f32], k: usize| -> Vec<f32> { v.chunks(N_SIGNALS).map(|r| r[k]).collect() };
+    let (clean, swapped) = (col(&h, CROSS_SIGNAL), col(&hs, CROSS_SIGNAL));
+    let clean_max = clean.iter().copied().fold(f32::MIN, f32::max);
+    let above = swapped.iter().filter(|&&v| v > clean_max).count();
+    assert!(
+        above * 10 >= n * 9,
+        "only {above} of {n} swapped pairs above every clean one"
+    );
+    // The embedding's own signal cannot see the swap: the same rows, reordered.
+    let mut own: Vec<f32> = col(&hs, 0);
+    let mut own_clean: Vec<f32> = col(&h, 0);
+    own.sort_by(f32::total_cmp);
+    own_clean.sort_by(f32::total_cmp);
+    for (x, y) in own.iter().zip(&own_clean) {
+        assert!((x - y).abs() < 1e-4);
+    }
+}
+
+#[test]
 fn the_health_head_needs_probes_and_its_certainty_never_trains_the_steer() {
     use fusion_core::models::health::{fit, N_SIGNALS};
     let b = 6;

@@ -103,7 +103,7 @@ fn export_health(dir: &Path, seed: u64) -> Result<Vec<(String, Tensor)>> {
     for (name, dims) in &names {
         let value = if name.ends_with(".precision") {
             (Tensor::eye(dims[0], candle_core::DType::F32, &candle_core::Device::Cpu)? * 0.5)?
-        } else if name.starts_with("health.gate.fallback.") {
+        } else if name.starts_with("health.gate.fallback.") || name == "health.cross.weight" {
             uniform(&mut rng, dims, -0.5, 0.5)?
         } else if name.starts_with("health.")
             && name.ends_with(".mean")
@@ -120,8 +120,8 @@ fn export_health(dir: &Path, seed: u64) -> Result<Vec<(String, Tensor)>> {
     // them up; and give the frames different brightness, so that the
     // Mahalanobis and appearance signals decide which are gated.
     // Signals: rgb_mahalanobis, seg_entropy, rgb_appearance,
-    // depth_mahalanobis, depth_invalid, depth_far.
-    let std = [0.01f32, 100.0, 0.01, 0.01, 1.0, 1.0];
+    // depth_mahalanobis, depth_invalid, depth_far, cross_sensor.
+    let std = [0.01f32, 100.0, 0.01, 0.01, 1.0, 1.0, 0.01];
     set(
         vm,
         "health.signals.std",

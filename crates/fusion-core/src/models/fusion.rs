@@ -39,10 +39,11 @@
 //! the bounds, and evaluation clamps to [-1, 1].
 //!
 //! - `health-conditional` (issue 13): the conditional head whose conditional
-//!   net also sees the six health signals `h` of [`crate::models::health`]:
-//!   `concat(F, h) (75) -> H -> ReLU -> S -> tanh = C`, control on
+//!   net also sees the seven health signals `h` of [`crate::models::health`]:
+//!   `concat(F, h) (76) -> H -> ReLU -> S -> tanh = C`, control on
 //!   `concat(F, C)`. The Mahalanobis distances are computed here from the
-//!   constants `health.{embedding,appearance,depth}.{mean,precision}`; the seg
+//!   constants `health.{embedding,appearance,depth,cross}.{mean,precision}`
+//!   (the cross-sensor residual `d - (B e + c)` from `health.cross.{weight,bias}`); the seg
 //!   entropy, the seg encoder's appearance statistics (96) and the depth
 //!   fractions come in as *probes* `[B, 99]`; `h` is standardised by
 //!   `health.signals.{mean,std}` and clamped to +-10. All are fitted on the
@@ -176,7 +177,7 @@ pub struct FusionOutput {
     pub multipliers: Option<Tensor>,
     /// `[B, S]` conditional vector C (`conditional`, `health-conditional`).
     pub conditional: Option<Tensor>,
-    /// `[B, 6]` standardised health signals, unclamped (`health-conditional`).
+    /// `[B, 7]` standardised health signals, unclamped (`health-conditional`).
     pub health: Option<Tensor>,
     /// `[B, 1]` predicted log Laplace scale `log b` (`certainty = true`).
     pub log_scale: Option<Tensor>,
@@ -353,6 +354,11 @@ struct HealthConsts {
     app_precision: Tensor,
     depth_mean: Tensor,
     depth_precision: Tensor,
+    /// `[dd, de]` and `[dd]`: the depth features predicted from the embedding.
+    cross_weight: Tensor,
+    cross_bias: Tensor,
+    cross_mean: Tensor,
+    cross_precision: Tensor,
     signal_mean: Tensor,
     signal_std: Tensor,
     gate: Option<GateConsts>,
@@ -364,6 +370,7 @@ impl HealthConsts {
         let e = vb.pp("embedding");
         let a = vb.pp("appearance");
         let d = vb.pp("depth");
+        let x = vb.pp("cross");
         let s = vb.pp("signals");
         let n = health::N_SIGNALS;
         // The depth net's control is as wide as the head's (both F4; the
@@ -397,12 +404,16 @@ impl HealthConsts {
             )?,
             depth_mean: constant(&d, depth_dim, "mean", Init::Const(0.0))?,
             depth_precision: constant(&d, (depth_dim, depth_dim), "precision", Init::Const(0.0))?,
+            cross_weight: constant(&x, (depth_dim, embedding_dim), "weight", Init::Const(0.0))?,
+            cross_bias: constant(&x, depth_dim, "bias", Init::Const(0.0))?,
+            cross_mean: constant(&x, depth_dim, "mean", Init::Const(0.0))?,
+            cross_precision: constant(&x, (depth_dim, depth_dim), "precision", Init::Const(0.0))?,
             signal_mean: constant(&s, n, "mean", Init::Const(0.0))?,
             signal_std: constant(&s, n, "std", Init::Const(1.0))?,
         })
     }
 
-    /// `[B, 6]` standardised health signals of raw inputs `d`, `e` and
+    /// `[B, 7]` standardised health signals of raw inputs `d`, `e` and
     /// probes `q` `[B, RGB_PROBES + 2]` (entropy, appearance statistics,
     /// invalid, far); the conditional net sees them clamped to +-`CLIP`,
     /// evaluation's detection scores unclamped.
@@ -424,8 +435,15 @@ impl HealthConsts {
         let le = ((de_sq / de)? + 1.0)?.log()?; // [B, 1]
         let la = ((da_sq / na as f64)? + 1.0)?.log()?; // [B, 1]
         let ld = ((dd_sq / dd)? + 1.0)?.log()?; // [B, 1]
+                                                // d - (B e + c): what depth sees that the RGB embedding does not predict.
+        let r = (d - e
+            .matmul(&self.cross_weight.t()?)?
+            .broadcast_add(&self.cross_bias)?)?;
+        let dr_sq =
+            health::distance_sq_tensor(&r, &self.cross_mean, &self.cross_precision)?.relu()?;
+        let lr = ((dr_sq / dd)? + 1.0)?.log()?; // [B, 1]
         let q_depth = q.narrow(1, health::RGB_PROBES, health::DEPTH_PROBES)?;
-        let raw = Tensor::cat(&[&le, &q.narrow(1, 0, 1)?, &la, &ld, &q_depth], 1)?; // [B, 6]
+        let raw = Tensor::cat(&[&le, &q.narrow(1, 0, 1)?, &la, &ld, &q_depth, &lr], 1)?; // [B, 7]
         raw.broadcast_sub(&self.signal_mean)?
             .broadcast_div(&self.signal_std)
     }
@@ -433,12 +451,12 @@ impl HealthConsts {
     /// `[B, 2]` gate scores, columns (depth, RGB): the largest standardised
     /// signal of each sensor (depth: its Mahalanobis distance, invalid and
     /// far fractions; RGB: its Mahalanobis distance, the seg entropy and the
-    /// appearance distance).
+    /// appearance distance). `cross_sensor` names no sensor: not used.
     fn gate_scores(&self, d: &Tensor, e: &Tensor, q: &Tensor) -> Result<Tensor> {
-        let h = self.signals(d, e, q)?; // [B, 6]
+        let h = self.signals(d, e, q)?; // [B, 7]
         let nr = health::RGB_SIGNALS;
         let rgb = h.narrow(1, 0, nr)?.max_keepdim(1)?; // [B, 1]
-        let depth = h.narrow(1, nr, health::N_SIGNALS - nr)?.max_keepdim(1)?; // [B, 1]
+        let depth = h.narrow(1, nr, health::DEPTH_SIGNALS)?.max_keepdim(1)?; // [B, 1]
         Tensor::cat(&[&depth, &rgb], 1)
     }
 
@@ -744,7 +762,7 @@ impl FusionHead {
         let n = health::N_SIGNALS;
         let (de, dd) = (self.embedding_dim, self.depth_dim);
         let na = health::APPEARANCE_DIM;
-        let parts: [(&str, &[f32], Vec<usize>); 8] = [
+        let parts: [(&str, &[f32], Vec<usize>); 12] = [
             ("embedding.mean", &fit.embedding.mean, vec![de]),
             (
                 "embedding.precision",
@@ -759,6 +777,14 @@ impl FusionHead {
             ),
             ("depth.mean", &fit.depth.mean, vec![dd]),
             ("depth.precision", &fit.depth.precision, vec![dd, dd]),
+            ("cross.weight", &fit.cross.weight, vec![dd, de]),
+            ("cross.bias", &fit.cross.bias, vec![dd]),
+            ("cross.mean", &fit.cross.residual.mean, vec![dd]),
+            (
+                "cross.precision",
+                &fit.cross.residual.precision,
+                vec![dd, dd],
+            ),
             ("signals.mean", &fit.signals.mean, vec![n]),
             ("signals.std", &fit.signals.std, vec![n]),
         ];
@@ -1127,10 +1153,10 @@ impl FusionHead {
                 let Some(q) = probes else {
                     bail!("fusion head: a health-conditional head needs the producers' probes")
                 };
-                let h = consts.signals(raw_depth, raw_embedding, q)?; // [B, 6]
+                let h = consts.signals(raw_depth, raw_embedding, q)?; // [B, 7]
                 let f = Tensor::cat(&[depth, embedding], 1)?; // [B, 69]
                 let hc = h.clamp(-health::CLIP, health::CLIP)?;
-                let fh = Tensor::cat(&[&f, &hc], 1)?; // [B, 75]
+                let fh = Tensor::cat(&[&f, &hc], 1)?; // [B, 76]
                 let c = conditional_vector(fc1, fc2, *activation, &fh)?; // [B, S]
                 let x = Tensor::cat(&[&f, &c], 1)?; // -> [B, 69 + S]
                 conditional = Some(c);

@@ -3,7 +3,7 @@
 //! label (issue 13). They are fitted on the clean training split of
 //! fusion-train only and stored in the head's file (docs/weights.md).
 //!
-//! Six signals, in this order ([`SIGNALS`]):
+//! Seven signals, in this order ([`SIGNALS`]):
 //!
 //! | signal | from | raw value |
 //! |---|---|---|
@@ -13,6 +13,16 @@
 //! | `depth_mahalanobis` | depth features `d` [5] | `ln(1 + D^2 / 5)` |
 //! | `depth_invalid` | depth map | fraction of pixels at 0 (no return; nothing lies at 0 m) |
 //! | `depth_far` | depth map | fraction of pixels at the far plane (>= 1, i.e. the clip) |
+//! | `cross_sensor` | `d` given `e` | `ln(1 + D^2 / 5)` of the residual `r = d - (B e + c)` |
+//!
+//! `cross_sensor` is the one signal of the pair rather than of a sensor: it
+//! asks whether the two sensors see the same scene. `B e + c` is the mean of
+//! `d` given `e` under the joint Gaussian of the clean rows, `B = C_de P_e`
+//! with `C_de` their cross-covariance and `P_e` the embedding's (regularised)
+//! precision below; `r`'s own mean and precision are fitted on the same rows.
+//! Each image of a swapped pair, or a depth frame frozen while the car moves,
+//! looks clean on its own; together they do not (docs/models.md). It names no
+//! sensor, so the health gate does not use it.
 //!
 //! `mu` and `P` (the precision, the inverse of the regularised covariance)
 //! are fitted per sensor on the clean training rows: covariance
@@ -43,18 +53,24 @@ use candle_core::{Tensor, D};
 use crate::error::{Error, Result};
 
 /// Names of the health signals, in the order of the head's health vector.
-pub const SIGNALS: [&str; 6] = [
+pub const SIGNALS: [&str; 7] = [
     "rgb_mahalanobis",
     "seg_entropy",
     "rgb_appearance",
     "depth_mahalanobis",
     "depth_invalid",
     "depth_far",
+    "cross_sensor",
 ];
 /// Number of health signals.
 pub const N_SIGNALS: usize = SIGNALS.len();
-/// The RGB signals come first in [`SIGNALS`], then the depth signals.
+/// The RGB signals come first in [`SIGNALS`], then the depth signals, then
+/// the cross-sensor one.
 pub const RGB_SIGNALS: usize = 3;
+/// Number of depth signals, after the RGB ones.
+pub const DEPTH_SIGNALS: usize = 3;
+/// Index of `cross_sensor` in [`SIGNALS`].
+pub const CROSS_SIGNAL: usize = RGB_SIGNALS + DEPTH_SIGNALS;
 /// Size of the appearance statistics: per-channel mean and std of the seg
 /// encoder's conv1 (16 channels) and conv2 (32).
 pub const APPEARANCE_DIM: usize = 2 * (16 + 32);
@@ -261,14 +277,116 @@ pub fn signal_stats(raw: &[f64]) -> SignalStats {
     }
 }
 
+/// The depth features predicted from the embedding, `B e + c`, and the
+/// Gaussian of the residual `d - (B e + c)` (the `cross_sensor` signal).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CrossFit {
+    /// Row-major `[dd, de]`.
+    pub weight: Vec<f32>,
+    /// `[dd]`.
+    pub bias: Vec<f32>,
+    pub residual: Gaussian,
+}
+
+impl CrossFit {
+    /// The residual `d - (B e + c)` of one pair, summed in f64.
+    pub fn residual(&self, emb: &[f32], depth: &[f32]) -> Vec<f32> {
+        let de = emb.len();
+        depth
+            .iter()
+            .enumerate()
+            .map(|(k, &d)| {
+                let row = &self.weight[k * de..(k + 1) * de];
+                let p: f64 = row
+                    .iter()
+                    .zip(emb)
+                    .map(|(&w, &e)| f64::from(w) * f64::from(e))
+                    .sum::<f64>()
+                    + f64::from(self.bias[k]);
+                (f64::from(d) - p) as f32
+            })
+            .collect()
+    }
+}
+
+/// Fits [`CrossFit`] on `rows`: `B = C_de P_e` with `P_e` the embedding's
+/// fitted precision, `c = mu_d - B mu_e`, then the residuals' Gaussian.
+pub fn fit_cross(
+    emb: &[f32],
+    de: usize,
+    depth: &[f32],
+    dd: usize,
+    emb_g: &Gaussian,
+    rows: &[usize],
+) -> Result<CrossFit> {
+    if rows.is_empty() {
+        return Err(Error::Compute(
+            "health: no rows to fit the cross-sensor residual on".into(),
+        ));
+    }
+    let n = rows.len() as f64;
+    let mut mu_d = vec![0f64; dd];
+    for &i in rows {
+        for (m, &x) in mu_d.iter_mut().zip(&depth[i * dd..(i + 1) * dd]) {
+            *m += f64::from(x);
+        }
+    }
+    mu_d.iter_mut().for_each(|m| *m /= n);
+    let mu_e: Vec<f64> = emb_g.mean.iter().map(|&m| f64::from(m)).collect();
+    // C_de [dd, de].
+    let mut c_de = vec![0f64; dd * de];
+    for &i in rows {
+        let e = &emb[i * de..(i + 1) * de];
+        for (k, &d) in depth[i * dd..(i + 1) * dd].iter().enumerate() {
+            let dk = f64::from(d) - mu_d[k];
+            for (c, (&x, m)) in c_de[k * de..(k + 1) * de]
+                .iter_mut()
+                .zip(e.iter().zip(&mu_e))
+            {
+                *c += dk * (f64::from(x) - m);
+            }
+        }
+    }
+    c_de.iter_mut().for_each(|c| *c /= n);
+    // B = C_de P_e (P_e symmetric).
+    let mut weight = vec![0f64; dd * de];
+    for k in 0..dd {
+        for j in 0..de {
+            weight[k * de + j] = (0..de)
+                .map(|a| c_de[k * de + a] * f64::from(emb_g.precision[a * de + j]))
+                .sum();
+        }
+    }
+    let bias: Vec<f64> = (0..dd)
+        .map(|k| mu_d[k] - (0..de).map(|j| weight[k * de + j] * mu_e[j]).sum::<f64>())
+        .collect();
+    let mut cross = CrossFit {
+        weight: weight.iter().map(|&w| w as f32).collect(),
+        bias: bias.iter().map(|&b| b as f32).collect(),
+        residual: Gaussian {
+            dim: dd,
+            mean: vec![0.0; dd],
+            precision: vec![0.0; dd * dd],
+        },
+    };
+    let mut residuals = vec![0f32; depth.len()];
+    for &i in rows {
+        let r = cross.residual(&emb[i * de..(i + 1) * de], &depth[i * dd..(i + 1) * dd]);
+        residuals[i * dd..(i + 1) * dd].copy_from_slice(&r);
+    }
+    cross.residual = fit_gaussian(&residuals, dd, rows)?;
+    Ok(cross)
+}
+
 /// Everything a health head stores: the feature distributions of both
-/// sensors and of the RGB appearance statistics, and the signals'
-/// standardisation.
+/// sensors, of the RGB appearance statistics and of the cross-sensor
+/// residual, and the signals' standardisation.
 #[derive(Debug, Clone, PartialEq)]
 pub struct HealthFit {
     pub embedding: Gaussian,
     pub appearance: Gaussian,
     pub depth: Gaussian,
+    pub cross: CrossFit,
     pub signals: SignalStats,
 }
 
@@ -291,44 +409,54 @@ pub fn fit(
         .flat_map(|q| q[1..].iter().copied())
         .collect();
     let appearance = fit_gaussian(&stats, APPEARANCE_DIM, rows)?;
+    let cross = fit_cross(emb, de, depth, dd, &embedding, rows)?;
+    let mut fit = HealthFit {
+        embedding,
+        appearance,
+        depth: depth_g,
+        cross,
+        signals: SignalStats {
+            mean: vec![0.0; N_SIGNALS],
+            std: vec![1.0; N_SIGNALS],
+        },
+    };
     let mut raw = Vec::with_capacity(rows.len() * N_SIGNALS);
     for &i in rows {
-        raw.extend(raw_signals(
-            &embedding,
-            &appearance,
-            &depth_g,
+        raw.extend(fit.raw_signals(
             &emb[i * de..(i + 1) * de],
             &depth[i * dd..(i + 1) * dd],
             &rgb_probes[i * RGB_PROBES..(i + 1) * RGB_PROBES],
             &depth_probes[i * DEPTH_PROBES..(i + 1) * DEPTH_PROBES],
         ));
     }
-    Ok(HealthFit {
-        embedding,
-        appearance,
-        depth: depth_g,
-        signals: signal_stats(&raw),
-    })
+    fit.signals = signal_stats(&raw);
+    Ok(fit)
 }
 
-/// The raw signals of one (depth row, RGB row) pair.
-pub fn raw_signals(
-    emb_g: &Gaussian,
-    appearance_g: &Gaussian,
-    depth_g: &Gaussian,
-    emb: &[f32],
-    depth: &[f32],
-    rgb_probes: &[f32],
-    depth_probes: &[f32],
-) -> [f64; N_SIGNALS] {
-    [
-        log_distance(emb_g.distance_sq(emb), emb_g.dim),
-        f64::from(rgb_probes[0]),
-        log_distance(appearance_g.distance_sq(&rgb_probes[1..]), appearance_g.dim),
-        log_distance(depth_g.distance_sq(depth), depth_g.dim),
-        f64::from(depth_probes[0]),
-        f64::from(depth_probes[1]),
-    ]
+impl HealthFit {
+    /// The raw (unstandardised) signals of one (depth row, RGB row) pair,
+    /// in f64: what the head computes in candle.
+    pub fn raw_signals(
+        &self,
+        emb: &[f32],
+        depth: &[f32],
+        rgb_probes: &[f32],
+        depth_probes: &[f32],
+    ) -> [f64; N_SIGNALS] {
+        let r = self.cross.residual(emb, depth);
+        [
+            log_distance(self.embedding.distance_sq(emb), self.embedding.dim),
+            f64::from(rgb_probes[0]),
+            log_distance(
+                self.appearance.distance_sq(&rgb_probes[1..]),
+                self.appearance.dim,
+            ),
+            log_distance(self.depth.distance_sq(depth), self.depth.dim),
+            f64::from(depth_probes[0]),
+            f64::from(depth_probes[1]),
+            log_distance(self.cross.residual.distance_sq(&r), self.cross.residual.dim),
+        ]
+    }
 }
 
 /// A health gate's constants (docs/models.md, "The health gate"): per
@@ -501,7 +629,7 @@ mod tests {
     #[test]
     fn signal_stats_floor_the_std_of_a_constant_signal() {
         let raw: Vec<f64> = (0..4)
-            .flat_map(|i| [i as f64, 1.0, 0.5, 2.0, 0.0, 0.3])
+            .flat_map(|i| [i as f64, 1.0, 0.5, 2.0, 0.0, 0.3, 0.7])
             .collect();
         let s = signal_stats(&raw);
         assert_eq!(s.mean[0], 1.5);
