@@ -198,6 +198,7 @@ class GateSide(nn.Module):
         super().__init__()
         self.register_buffer("threshold", torch.full((1,), torch.finfo(torch.float32).max))
         self.register_buffer("median", torch.zeros(1))
+        self.register_buffer("blank_score", torch.full((1,), torch.finfo(torch.float32).max))
         self.register_buffer(features_name, torch.zeros(features))
         self.register_buffer("blank_probes", torch.zeros(n_probes))
 
@@ -207,6 +208,7 @@ class Gate(nn.Module):
         super().__init__()
         self.depth = GateSide(depth_dim, 2, "blank_features")
         self.rgb = GateSide(embedding_dim, RGB_PROBES, "blank_embedding")
+        self.register_buffer("prior_steer", torch.zeros(1))
         self.fallback = Control(depth_dim, 10)  # the depth net's control layers
 
 
@@ -260,6 +262,11 @@ class HealthHead(nn.Module):
         n_depth = m_depth / (g.depth.threshold - g.depth.median).clamp_min(1e-3)
         n_rgb = m_rgb / (g.rgb.threshold - g.rgb.median).clamp_min(1e-3)
         replace_e = ge & ~(gd & (n_rgb < n_depth))
+        # Both gated and the trusted sensor as far out as its blank input: the prior.
+        def dead(m, side):
+            return m + side.threshold >= side.blank_score - side.blank_score.abs() * 1e-5
+        trusted_dead = torch.where(n_rgb < n_depth, dead(m_rgb, g.rgb), dead(m_depth, g.depth))
+        untrusted = gd & ge & trusted_dead
         dg = torch.where(gd, g.depth.blank_features, d)
         eg = torch.where(replace_e, g.rgb.blank_embedding, e)
         qg = torch.cat([torch.where(replace_e, g.rgb.blank_probes, q[:, :RGB_PROBES]),
@@ -271,6 +278,7 @@ class HealthHead(nn.Module):
         steer = self.control(x)
         log_b = self.certainty(torch.cat([x, h], 1)).clamp(-15, 3)
         steer = torch.where(replace_e, g.fallback(d), steer)
+        steer = torch.where(untrusted, g.prior_steer, steer)
         return steer, log_b
 
 

@@ -580,6 +580,10 @@ fn the_health_gate_feeds_a_gated_sensor_exactly_its_blank_input() {
         rgb_threshold: sorted(1)[b / 2],
         depth_median: sorted(0)[0],
         rgb_median: sorted(1)[0],
+        // No row as far out as a dead sensor: every row steers by its inputs.
+        depth_blank_score: f32::MAX,
+        rgb_blank_score: f32::MAX,
+        prior_steer: 0.25,
         blank_depth: blank_d.clone(),
         blank_depth_probes: vec![1.0, 0.0],
         blank_embedding: blank_e.clone(),
@@ -707,6 +711,11 @@ fn a_gated_rgb_row_steers_by_the_depth_net_and_every_other_row_by_the_head() {
         rgb_threshold: sorted(1)[b / 2],
         depth_median: sorted(0)[b / 4],
         rgb_median: sorted(1)[b / 4],
+        // Between the threshold and the largest score: some doubly gated
+        // rows have no sensor to trust.
+        depth_blank_score: sorted(0)[7 * b / 8],
+        rgb_blank_score: sorted(1)[7 * b / 8],
+        prior_steer: 0.25,
         blank_depth: vec![0.5; 5],
         blank_depth_probes: vec![1.0, 0.0],
         blank_embedding: vec![0.1; 64],
@@ -727,14 +736,38 @@ fn a_gated_rgb_row_steers_by_the_depth_net_and_every_other_row_by_the_head() {
     let replaced = rgb_replaced(&margins, &gate);
     let (steer, head_steer) = (flat(&out.steer), flat(&own.steer));
     let depth_steer = flat(&depth_net.control(&d).unwrap());
-    // [RGB replaced, head], and of the rows with both gated: [depth trusted, RGB trusted].
-    let (mut cases, mut double) = ([0usize; 2], [0usize; 2]);
+    // [RGB replaced, head, prior], and of the rows with both gated:
+    // [depth trusted, RGB trusted, neither].
+    let (mut cases, mut double) = ([0usize; 3], [0usize; 3]);
     for i in 0..b {
         let (depth_gated, rgb_gated) = (margins[2 * i] > 0.0, margins[2 * i + 1] > 0.0);
+        // The sensor the double-failure rule trusts, as far out as a dead one?
+        let (score_d, score_e) = (
+            margins[2 * i] + gate.depth_threshold,
+            margins[2 * i + 1] + gate.rgb_threshold,
+        );
+        let dead = |s: f32, blank: f32| s >= blank - blank.abs() * 1e-5;
+        let as_dead = if replaced[i] {
+            dead(score_d, gate.depth_blank_score)
+        } else {
+            dead(score_e, gate.rgb_blank_score)
+        };
+        let untrusted = depth_gated && rgb_gated && as_dead;
         if depth_gated && rgb_gated {
-            double[usize::from(!replaced[i])] += 1;
+            double[if untrusted {
+                2
+            } else {
+                usize::from(!replaced[i])
+            }] += 1;
         }
-        if replaced[i] {
+        if untrusted {
+            cases[2] += 1;
+            assert_eq!(steer[i], gate.prior_steer, "row {i}: the prior");
+            assert_eq!(
+                head_steer[i], gate.prior_steer,
+                "row {i}: the prior, either fallback"
+            );
+        } else if replaced[i] {
             cases[0] += 1;
             assert_eq!(steer[i], depth_steer[i], "row {i}: the depth net's steer");
         } else {
@@ -742,8 +775,8 @@ fn a_gated_rgb_row_steers_by_the_depth_net_and_every_other_row_by_the_head() {
             assert_eq!(steer[i], head_steer[i], "row {i}: the head's steer");
         }
     }
-    assert!(cases[0] > 0 && cases[1] > 0, "{cases:?}");
-    assert!(double[0] > 0 && double[1] > 0, "double failures {double:?}");
+    assert!(cases.iter().all(|&c| c > 0), "{cases:?}");
+    assert!(double.iter().all(|&c| c > 0), "double failures {double:?}");
     // The fallback's constants are never trained.
     assert!(!fusion::is_trained("health.gate.fallback.fc1.weight"));
 }

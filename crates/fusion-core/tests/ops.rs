@@ -438,12 +438,19 @@ fn random_head(cfg: &FusionConfig, seed: u64) -> (VarMap, FusionHead) {
     let (vm, head) =
         build_initialised(&mut rng, |vb| FusionHead::new(cfg, vb)).expect("head builds");
     let data = vm.data().lock().unwrap();
-    for (name, var) in data.iter() {
+    // In name order: the VarMap's hash order differs between runs, and the
+    // draws must not.
+    let mut vars: Vec<_> = data.iter().collect();
+    vars.sort_by(|a, b| a.0.cmp(b.0));
+    for (name, var) in vars {
         let dims = var.dims().to_vec();
         let t = if name.ends_with(".std") {
             (randn(&mut rng, &dims, 0.2).abs().unwrap() + 0.5).unwrap()
         } else if name.ends_with("threshold") {
             Tensor::new(&[0.3f32], &Device::Cpu).unwrap()
+        } else if name.ends_with(".blank_score") {
+            // Some doubly gated rows at or beyond it (the prior steers them), some not.
+            Tensor::new(&[1.0f32], &Device::Cpu).unwrap()
         } else if name.starts_with("standardise") || name.starts_with("health") {
             randn(&mut rng, &dims, 0.3)
         } else {

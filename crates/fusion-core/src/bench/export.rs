@@ -86,6 +86,9 @@ fn set(vm: &candle_nn::VarMap, name: &str, value: &Tensor) -> Result<()> {
     Ok(var.set(value)?)
 }
 
+/// The exported gate's prior steer: a value no other path of the batch gives.
+const PRIOR_STEER: f32 = 0.125;
+
 /// The gated health head's file and its inputs and outputs (module docs).
 fn export_health(dir: &Path, seed: u64) -> Result<Vec<(String, Tensor)>> {
     let m = HealthModels::new(seed, crate::ops::Kernels::Fused)?;
@@ -167,16 +170,57 @@ fn export_health(dir: &Path, seed: u64) -> Result<Vec<(String, Tensor)>> {
         )));
     }
     let rgb_spread = (lo * hi).sqrt();
+    // One doubly gated frame with no sensor to trust (the prior steers it):
+    // of the sensor the double-failure rule trusts on two or more doubly gated
+    // frames, the blank score is the highest such frame's score; the other
+    // sensor is never as far out as its blank. Every other doubly gated
+    // frame keeps its trusted sensor.
+    let trusted: Vec<(usize, f32)> = scores
+        .iter()
+        .filter(|r| r[0] > t_depth && r[1] > t_rgb)
+        .map(|r| {
+            let rgb = (r[1] - t_rgb) / rgb_spread < r[0] - t_depth;
+            if rgb {
+                (1, r[1])
+            } else {
+                (0, r[0])
+            }
+        })
+        .collect();
+    let Some(side) = (0..2).find(|&c| trusted.iter().filter(|t| t.0 == c).count() >= 2) else {
+        return Err(Error::Compute(format!(
+            "export: no sensor is trusted on two doubly gated frames ({trusted:?}): the prior's path cannot be covered"
+        )));
+    };
+    let highest = trusted
+        .iter()
+        .filter(|t| t.0 == side)
+        .map(|t| t.1)
+        .fold(f32::MIN, f32::max);
+    let blank_score = |c: usize| if c == side { highest } else { f32::MAX };
     let dev = candle_core::Device::Cpu;
     for (name, value) in [
         ("health.gate.depth.threshold", t_depth),
         ("health.gate.rgb.threshold", t_rgb),
         ("health.gate.depth.median", t_depth - 1.0),
         ("health.gate.rgb.median", t_rgb - rgb_spread),
+        ("health.gate.depth.blank_score", blank_score(0)),
+        ("health.gate.rgb.blank_score", blank_score(1)),
+        ("health.gate.prior_steer", PRIOR_STEER),
     ] {
         set(vm, name, &Tensor::new(&[value], &dev)?)?;
     }
     let out = m.head.forward_with_probes(&d, &e, Some(&q))?;
+    if !out
+        .steer
+        .flatten_all()?
+        .to_vec1::<f32>()?
+        .contains(&PRIOR_STEER)
+    {
+        return Err(Error::Compute(
+            "export: no frame of the health batch has no sensor to trust (the prior's path)".into(),
+        ));
+    }
     let log_scale = out
         .log_scale
         .ok_or_else(|| Error::Compute("export: the health head has no certainty".into()))?;

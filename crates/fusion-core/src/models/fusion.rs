@@ -249,6 +249,10 @@ pub fn is_trained(name: &str) -> bool {
     })
 }
 
+/// Relative slack below a blank input's gate score at which a score counts
+/// as a dead sensor's (float order only, far below any real difference).
+pub const BLANK_SCORE_SLACK: f64 = 1e-5;
+
 /// Prefix of a health head's fitted constants (docs/weights.md).
 pub const HEALTH_PREFIX: &str = "health";
 
@@ -262,6 +266,13 @@ struct GateConsts {
     /// double-failure rule's scale, `health::normalised_margin`).
     depth_median: Tensor,
     rgb_median: Tensor,
+    /// The gate scores of the blank inputs (a dead sensor's): a sensor
+    /// scoring at least as high carries no more than a dead one.
+    depth_blank_score: Tensor,
+    rgb_blank_score: Tensor,
+    /// The clean training rows' mean steer: what a frame with no sensor to
+    /// trust steers (the mean-steer baseline's constant).
+    prior_steer: Tensor,
     blank_depth: Tensor,
     blank_depth_probes: Tensor,
     blank_embedding: Tensor,
@@ -310,6 +321,9 @@ impl GateConsts {
             rgb_threshold: constant(&r, 1, "threshold", never)?,
             depth_median: constant(&d, 1, "median", Init::Const(0.0))?,
             rgb_median: constant(&r, 1, "median", Init::Const(0.0))?,
+            depth_blank_score: constant(&d, 1, "blank_score", never)?,
+            rgb_blank_score: constant(&r, 1, "blank_score", never)?,
+            prior_steer: constant(&vb, 1, "prior_steer", Init::Const(0.0))?,
             blank_depth: constant(&d, depth_dim, "blank_features", Init::Const(0.0))?,
             blank_depth_probes: constant(
                 &d,
@@ -460,24 +474,25 @@ impl HealthConsts {
         Tensor::cat(&[&depth, &rgb], 1)
     }
 
-    /// The gated inputs `(d, e, q)`, the gate margins `[B, 2]` and which
-    /// frames' RGB is replaced (u8 `[B, 1]`): a sensor whose score exceeds
-    /// its threshold gets the blank input (features and probes) instead of
-    /// its own, exactly what blank-failure training showed. With both
-    /// sensors over their thresholds, the double-failure rule
+    /// The gated inputs: a sensor whose score exceeds its threshold gets the
+    /// blank input (features and probes) instead of its own, exactly what
+    /// blank-failure training showed. With both sensors over their
+    /// thresholds, the double-failure rule
     /// (`health::trust_rgb_in_double_failure` on `health::normalised_margin`)
-    /// keeps the RGB input when it is the less anomalous of the two.
-    fn apply_gate(
-        &self,
-        g: &GateConsts,
-        d: &Tensor,
-        e: &Tensor,
-        q: &Tensor,
-    ) -> Result<(Tensor, Tensor, Tensor, Tensor, Tensor)> {
+    /// keeps the RGB input when it is the less anomalous of the two, and no
+    /// sensor is trusted when the less anomalous one scores at least what
+    /// its blank input scores ([`Gated::untrusted`]).
+    fn apply_gate(&self, g: &GateConsts, d: &Tensor, e: &Tensor, q: &Tensor) -> Result<Gated> {
         let thresholds = Tensor::cat(&[&g.depth_threshold, &g.rgb_threshold], 0)?; // [2]
         let medians = Tensor::cat(&[&g.depth_median, &g.rgb_median], 0)?; // [2]
+        let blank = Tensor::cat(&[&g.depth_blank_score, &g.rgb_blank_score], 0)?; // [2]
+                                                                                  // Float-order slack: a blank input's score in another batch may
+                                                                                  // differ from the fit's in the last bits.
+        let dead = (&blank - (blank.abs()? * BLANK_SCORE_SLACK)?)?; // [2]
         let spread = (&thresholds - &medians)?.maximum(health::SPREAD_FLOOR)?; // [2]
-        let margin = self.gate_scores(d, e, q)?.broadcast_sub(&thresholds)?; // [B, 2]
+        let scores = self.gate_scores(d, e, q)?; // [B, 2]
+        let as_dead = scores.broadcast_ge(&dead)?; // u8 [B, 2]
+        let margin = scores.broadcast_sub(&thresholds)?; // [B, 2]
         let normalised = margin.broadcast_div(&spread)?; // [B, 2]
         let failed_d = margin.narrow(1, 0, 1)?.gt(0f32)?; // u8 [B, 1]
         let failed_e = margin.narrow(1, 1, 1)?.gt(0f32)?;
@@ -486,7 +501,12 @@ impl HealthConsts {
             .lt(&normalised.narrow(1, 0, 1)?)?; // u8 [B, 1]
                                                 // Trusted: both gated and RGB the less anomalous.
         let trust_rgb = (&failed_d * &rgb_less)?;
-        let replace_e = failed_e.gt(&trust_rgb)?; // failed and not trusted
+        // Failed and not trusted.
+        let replace_e = failed_e.gt(&trust_rgb)?;
+        // Both gated, and the sensor the rule would trust no better than dead.
+        let trusted_dead =
+            rgb_less.where_cond(&as_dead.narrow(1, 1, 1)?, &as_dead.narrow(1, 0, 1)?)?;
+        let untrusted = ((&failed_d * &failed_e)? * trusted_dead)?;
         let np = health::RGB_PROBES;
         let d = replace_rows(&failed_d, &g.blank_depth, d)?;
         let e = replace_rows(&replace_e, &g.blank_embedding, e)?;
@@ -497,7 +517,41 @@ impl HealthConsts {
             &q.narrow(1, np, health::DEPTH_PROBES)?,
         )?;
         let q = Tensor::cat(&[&q_rgb, &q_depth], 1)?; // [B, RGB_PROBES + 2]
-        Ok((d, e, q, margin, replace_e))
+        Ok(Gated {
+            depth: d,
+            embedding: e,
+            probes: q,
+            margin,
+            rgb_replaced: replace_e,
+            untrusted,
+        })
+    }
+}
+
+/// What the health gate makes of a batch ([`HealthConsts::apply_gate`]).
+#[derive(Debug, Clone)]
+struct Gated {
+    /// The inputs the head sees: a gated sensor's replaced by its blank input.
+    depth: Tensor,
+    embedding: Tensor,
+    probes: Tensor,
+    /// `[B, 2]` (depth, RGB): gate score minus threshold; > 0: gated.
+    margin: Tensor,
+    /// u8 `[B, 1]`: the frame's RGB was replaced (the depth-net fallback steers it).
+    rgb_replaced: Tensor,
+    /// u8 `[B, 1]`: both sensors gated and the less anomalous one scoring at
+    /// least its blank input's score: no sensor is trusted, the frame steers
+    /// the prior (the clean training rows' mean steer).
+    untrusted: Tensor,
+}
+
+impl Gated {
+    /// `steer` `[B, 1]` with the untrusted frames' replaced by `prior` `[1]`.
+    fn with_prior(&self, prior: &Tensor, steer: &Tensor) -> Result<Tensor> {
+        let shape = steer.shape();
+        self.untrusted
+            .broadcast_as(shape)?
+            .where_cond(&prior.unsqueeze(0)?.broadcast_as(shape)?, steer)
     }
 }
 
@@ -552,7 +606,7 @@ enum Head {
         fc1: Linear,
         fc2: Linear,
         activation: CondActivation,
-        consts: HealthConsts,
+        consts: Box<HealthConsts>,
     },
 }
 
@@ -622,7 +676,7 @@ impl FusionHead {
                     fc1: linear(f + health::N_SIGNALS, cfg.cond_hidden, c.pp("fc1"))?,
                     fc2: linear(cfg.cond_hidden, cfg.cond_size, c.pp("fc2"))?,
                     activation: cfg.cond_activation,
-                    consts: HealthConsts::new(cfg, vb.pp(HEALTH_PREFIX))?,
+                    consts: Box::new(HealthConsts::new(cfg, vb.pp(HEALTH_PREFIX))?),
                 };
                 (head, f + cfg.cond_size)
             }
@@ -807,11 +861,14 @@ impl FusionHead {
             .data()
             .lock()
             .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
-        let parts: [(&str, &[f32]); 8] = [
+        let parts: [(&str, &[f32]); 11] = [
             ("depth.threshold", &[fit.depth_threshold]),
             ("rgb.threshold", &[fit.rgb_threshold]),
             ("depth.median", &[fit.depth_median]),
             ("rgb.median", &[fit.rgb_median]),
+            ("depth.blank_score", &[fit.depth_blank_score]),
+            ("rgb.blank_score", &[fit.rgb_blank_score]),
+            ("prior_steer", &[fit.prior_steer]),
             ("depth.blank_features", &fit.blank_depth),
             ("depth.blank_probes", &fit.blank_depth_probes),
             ("rgb.blank_embedding", &fit.blank_embedding),
@@ -952,7 +1009,8 @@ impl FusionHead {
         // The constant part of the forward (gate, standardisation, health
         // signals) through candle: nothing in it is trained, so it records
         // no graph.
-        let (mut d, mut e, mut rgb_replaced) = (depth.clone(), embedding.clone(), None);
+        let (mut d, mut e, mut gated) = (depth.clone(), embedding.clone(), None);
+        let mut prior = None;
         let mut h = None;
         if let Head::HealthConditional { consts, .. } = &self.head {
             let Some(probes) = probes else {
@@ -960,8 +1018,10 @@ impl FusionHead {
             };
             let mut q = probes.clone();
             if let Some(g) = &consts.gate {
-                let (gd, ge, gq, _, replaced) = consts.apply_gate(g, depth, embedding, probes)?;
-                (d, e, q, rgb_replaced) = (gd, ge, gq, Some(replaced));
+                let x = consts.apply_gate(g, depth, embedding, probes)?;
+                (d, e, q) = (x.depth.clone(), x.embedding.clone(), x.probes.clone());
+                gated = Some(x);
+                prior = Some(&g.prior_steer);
             }
             let signals = consts.signals(&d, &e, &q)?;
             h = Some(
@@ -978,11 +1038,23 @@ impl FusionHead {
         let features = Tensor::cat(&[&ds, &es], 1)?
             .flatten_all()?
             .to_vec1::<f32>()?;
-        let fallback = match (self.fallback(), &rgb_replaced) {
-            (Some(fb), Some(replaced)) => Some((
-                replaced.flatten_all()?.to_vec1::<u8>()?,
-                fb.forward(depth)?.flatten_all()?.to_vec1::<f32>()?,
-            )),
+        // Rows the head does not steer (none of them trains it): the depth
+        // net's for a replaced RGB, the prior's for a frame with no sensor
+        // to trust; as `forward_inner` does.
+        let fallback = match (&gated, prior) {
+            (Some(x), Some(prior)) => {
+                let b1 = (b, 1);
+                let (mut mask, mut steer) = (x.untrusted.clone(), prior.broadcast_as(b1)?);
+                if let Some(fb) = self.fallback() {
+                    steer = x.rgb_replaced.where_cond(&fb.forward(depth)?, &steer)?;
+                    mask = mask.maximum(&x.rgb_replaced)?;
+                }
+                steer = x.with_prior(prior, &steer)?;
+                Some((
+                    mask.flatten_all()?.to_vec1::<u8>()?,
+                    steer.contiguous()?.flatten_all()?.to_vec1::<f32>()?,
+                ))
+            }
             _ => None,
         };
         // The trained weights, read in place.
@@ -1114,18 +1186,26 @@ impl FusionHead {
         let ungated_depth = depth;
         // The health gate first: a gated sensor's raw input becomes the
         // blank one, and everything below sees only that.
-        let gated;
-        let (depth, embedding, probes, gate, rgb_replaced) = match (&self.head, probes) {
+        let gated_batch;
+        let (depth, embedding, probes, gated, prior) = match (&self.head, probes) {
             (Head::HealthConditional { consts, .. }, Some(q)) => match &consts.gate {
                 Some(g) => {
-                    gated = consts.apply_gate(g, depth, embedding, q)?;
-                    let (d, e, q, margin, replaced) = &gated;
-                    (d, e, Some(q), Some(margin.clone()), Some(replaced))
+                    gated_batch = consts.apply_gate(g, depth, embedding, q)?;
+                    let x = &gated_batch;
+                    (
+                        &x.depth,
+                        &x.embedding,
+                        Some(&x.probes),
+                        Some(x),
+                        Some(&g.prior_steer),
+                    )
                 }
                 None => (depth, embedding, probes, None, None),
             },
             _ => (depth, embedding, probes, None, None),
         };
+        let gate = gated.map(|x| x.margin.clone());
+        let rgb_replaced = gated.map(|x| &x.rgb_replaced);
         let (raw_depth, raw_embedding) = (depth, embedding);
         let (depth, embedding) = match &self.standardise {
             Some((sd, se)) => (&sd.forward(depth)?, &se.forward(embedding)?),
@@ -1203,6 +1283,12 @@ impl FusionHead {
             // The raw depth features, not the gate's blank replacement.
             let depth_net = fallback.forward(ungated_depth)?; // [B, 5] -> [B, 1]
             steer = rgb_gated.where_cond(&depth_net, &steer)?;
+        }
+        if let (Some(x), Some(prior)) = (gated, prior) {
+            // Both sensors gated and even the less anomalous one as far out as
+            // a dead sensor: neither is trusted, the frame steers the prior
+            // (docs/models.md, "The double-failure rule").
+            steer = x.with_prior(prior, &steer)?;
         }
         let out = FusionOutput {
             steer,

@@ -461,14 +461,19 @@ impl HealthFit {
 
 /// A health gate's constants (docs/models.md, "The health gate"): per
 /// sensor the threshold on its gate score, the median of that score on the
-/// clean training rows (the scale of [`normalised_margin`]) and the blank
-/// input that replaces a gated one.
+/// clean training rows (the scale of [`normalised_margin`]), the blank
+/// input that replaces a gated one and that blank input's own score; and
+/// the clean training rows' mean steer, the prior a frame with no sensor to
+/// trust steers.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GateFit {
     pub depth_threshold: f32,
     pub rgb_threshold: f32,
     pub depth_median: f32,
     pub rgb_median: f32,
+    pub depth_blank_score: f32,
+    pub rgb_blank_score: f32,
+    pub prior_steer: f32,
     pub blank_depth: Vec<f32>,
     pub blank_depth_probes: Vec<f32>,
     pub blank_embedding: Vec<f32>,

@@ -399,6 +399,7 @@ fn fit_gate(
     bank: &SensorBank,
     train: &[usize],
     fa: f64,
+    prior_steer: f64,
 ) -> Result<String> {
     let clean: Vec<(Pick, Pick)> = train
         .iter()
@@ -407,11 +408,16 @@ fn fit_gate(
     let s = gate_scores(head, bank, &clean)?;
     let column = |c: usize| -> Vec<f32> { s.iter().skip(c).step_by(2).copied().collect() };
     let n = bank.n;
+    // The blank inputs' own scores (each sensor's score reads its own inputs only).
+    let blank = gate_scores(head, bank, &[(Pick::Blank, Pick::Blank)])?;
     let fit = crate::models::health::GateFit {
         depth_threshold: crate::models::health::gate_threshold(&column(0), fa),
         rgb_threshold: crate::models::health::gate_threshold(&column(1), fa),
         depth_median: crate::models::health::median(&column(0)),
         rgb_median: crate::models::health::median(&column(1)),
+        depth_blank_score: blank[0],
+        rgb_blank_score: blank[1],
+        prior_steer: prior_steer as f32,
         blank_depth: bank.depth.row(n).to_vec(),
         blank_depth_probes: bank.depth.probe(n).to_vec(),
         blank_embedding: bank.rgb.row(n).to_vec(),
@@ -455,11 +461,14 @@ fn fit_gate(
         ));
     }
     Ok(format!(
-        "health gate at false-alarm budget {fa}: thresholds depth {:.3}, RGB {:.3} (clean medians {:.3}, {:.3}); fires on training rows: {}",
+        "health gate at false-alarm budget {fa}: thresholds depth {:.3}, RGB {:.3} (clean medians {:.3}, {:.3}; blank inputs {:.3}, {:.3}; prior steer {:.4}); fires on training rows: {}",
         fit.depth_threshold,
         fit.rgb_threshold,
         fit.depth_median,
         fit.rgb_median,
+        fit.depth_blank_score,
+        fit.rgb_blank_score,
+        fit.prior_steer,
         rates.join(", ")
     ))
 }
@@ -718,7 +727,7 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
         split.train.len(),
         split.val.len(),
     ));
-    let (_, baseline) = mean_steer_baseline(&images, &split);
+    let (mean_steer, baseline) = mean_steer_baseline(&images, &split);
     let (varmap, head) = build_initialised(&mut Rng::derive(seed, STREAM_INIT), |vb| {
         FusionHead::new(&cfg.head, vb)
     })?;
@@ -739,7 +748,7 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
         )?;
         head.set_health_fit(&varmap, &fit)?;
         if let Some(fa) = cfg.head.gate_false_alarm {
-            let line = fit_gate(&head, &varmap, &bank, &split.train, fa)?;
+            let line = fit_gate(&head, &varmap, &bank, &split.train, fa, mean_steer)?;
             if head.has_depth_net_fallback() {
                 head.set_gate_fallback(&varmap, &producers.depth.control_tensors())?;
             }
