@@ -26,12 +26,23 @@ if [ "$profile" = ci ] && [ -z "${FUSION_CACHE_DIR:-}" ]; then
   export FUSION_CACHE_DIR=runs/cache
 fi
 
+# --force deletes everything this profile trains (its data too, except
+# committed fixtures), in the background: renamed out of the way first
+# (scripts/trash.sh), so no stage waits for the deletion nor sees half of it.
+# shellcheck source=scripts/trash.sh
+. scripts/trash.sh
+outputs=("runs/$profile")
+if [ "$profile" != ci ]; then
+  data_out=$(sed -n 's/^output = "\(.*\)"/\1/p' "$configs/datagen.toml")
+  [ -z "$data_out" ] || outputs+=("$data_out")
+fi
+swept=()
+for out in "${outputs[@]}"; do
+  parent=$(dirname -- "$out")
+  [[ " ${swept[*]} " == *" $parent "* ]] || { trash_sweep "$parent"; swept+=("$parent"); }
+done
 if [ "$force" = --force ]; then
-  # Everything this profile trains (its data too, except committed fixtures).
-  rm -rf -- "runs/$profile"
-  if [ "$profile" != ci ]; then
-    rm -rf -- "$(sed -n 's/^output = "\(.*\)"/\1/p' "$configs/datagen.toml")"
-  fi
+  for out in "${outputs[@]}"; do trash_move "$out"; done
 fi
 
 # Stage 0: data. The ci profile trains on the committed fixtures.
@@ -116,3 +127,4 @@ rm -rf -- "$eval_dir"
 
 echo
 echo "pipeline ($profile) finished in $(( $(date +%s) - started )) s: report in $eval_dir/report.md"
+trash_still_running
