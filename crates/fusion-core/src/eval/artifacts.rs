@@ -315,6 +315,9 @@ pub fn load_test_sets(
                 depth: &producers.depth,
                 probes: true,
                 decoder: true,
+                // Segmentation's scores take the clean rows' classes from
+                // the entropy probe's decoder pass (eval::predict::segment_set).
+                classes: true,
                 max_depth_m: producers.max_depth_m,
                 batch: cfg.batch,
             },

@@ -5,15 +5,14 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use candle_core::{DType, Device, Tensor};
-use rayon::prelude::*;
+use candle_core::{Device, Tensor};
 
 use super::artifacts::{Producers, TestSet};
 use super::catalogue;
 use super::metrics::Confusion;
 use crate::config::eval::Sensors;
 use crate::error::{Error, Result};
-use crate::features::bank::Pick;
+use crate::features::bank::{decoder_classes, Pick};
 use crate::models::FusionHead;
 
 /// Steering predictions and, for multiplier heads, `[M_D, M_E]` per sample.
@@ -77,10 +76,13 @@ pub fn targets(set: &TestSet) -> Vec<f64> {
 }
 
 /// The seg net's classes of every clean sample of `set`, against its labels,
-/// and those of the samples `keep`. The decoder runs on the bank's
-/// embeddings (`SegNet::embed`, the ones the heads see), so the encoder is
-/// not run a second time; `batch` must be the bank's extraction batch, so
-/// that the decoder sees the same batches as the bank's entropy probe.
+/// and those of the samples `keep`. The decoder's classes of the bank's
+/// embeddings (`SegNet::embed`, the ones the heads see): those the bank
+/// kept from its entropy probe's decoder pass when it was built
+/// ([`crate::features::bank::SensorBank::classes`]), else the decoder runs
+/// again on the stored embeddings; `batch` must be the bank's extraction
+/// batch, so that the decoder sees the same batches as the bank's entropy
+/// probe, and both ways give the same classes.
 pub fn segment_set(
     p: &Producers,
     set: &TestSet,
@@ -93,30 +95,25 @@ pub fn segment_set(
     let px = set.images.side * set.images.side;
     let all: Vec<usize> = (0..set.images.n).collect();
     let rows = &set.bank.rgb;
+    let stored = &set.bank.classes;
+    let have_classes = stored.len() == set.images.n * px;
     for idx in all.chunks(batch.max(1)) {
         let (first, b) = (idx[0], idx.len());
-        let e = Tensor::from_slice(
-            &rows.values[first * rows.dim..(first + b) * rows.dim],
-            (b, rows.dim),
-            &Device::Cpu,
-        )?; // [B, 64]
-            // The argmax per sample over the thread pool (candle's runs on one
-            // thread); the same op on each sample, so the same classes.
-        let logits = p.seg.decode(&e)?; // [B, C, H, W]
-        let pred: Vec<Vec<u8>> = (0..idx.len())
-            .into_par_iter()
-            .map(|k| -> Result<Vec<u8>> {
-                Ok(logits
-                    .narrow(0, k, 1)?
-                    .argmax(1)?
-                    .flatten_all()?
-                    .to_dtype(DType::U8)?
-                    .to_vec1::<u8>()?) // [H*W]
-            })
-            .collect::<Result<_>>()?;
+        let decoded;
+        let pred: &[u8] = if have_classes {
+            &stored[first * px..(first + b) * px]
+        } else {
+            let e = Tensor::from_slice(
+                &rows.values[first * rows.dim..(first + b) * rows.dim],
+                (b, rows.dim),
+                &Device::Cpu,
+            )?; // [B, 64]
+            decoded = decoder_classes(&p.seg.decode(&e)?)?; // [B * H * W]
+            &decoded
+        };
         for (k, &i) in idx.iter().enumerate() {
             let truth = &set.images.labels[i * px..(i + 1) * px];
-            let guess = &pred[k];
+            let guess = &pred[k * px..(k + 1) * px];
             confusion.add(truth, guess);
             if keep.contains(&i) {
                 kept.push(guess.to_vec());

@@ -106,6 +106,12 @@ pub struct SensorBank {
     pub rgb: SensorRows,
     pub rgb_slots: Vec<String>,
     pub depth_slots: Vec<String>,
+    /// The seg decoder's class of every pixel of every clean sample
+    /// (`[n, side * side]`, [`decoder_classes`] of the decoder pass that
+    /// gave the entropy probe), when built with [`Producers::classes`];
+    /// empty otherwise. Never stored: evaluate's segmentation scores use
+    /// them instead of decoding the clean rows a second time.
+    pub classes: Vec<u8>,
 }
 
 /// The frozen producers and what to compute with them.
@@ -117,13 +123,25 @@ pub struct Producers<'a> {
     pub probes: bool,
     /// `seg`'s decoder holds trained weights, so probes can be computed.
     pub decoder: bool,
+    /// Also keep the decoder's classes of the clean rows
+    /// ([`SensorBank::classes`]); only where the probes are computed (their
+    /// decoder pass gives them), and not for clean rows taken from a stored
+    /// bank.
+    pub classes: bool,
     pub max_depth_m: f32,
     pub batch: usize,
 }
 
 impl Producers<'_> {
-    /// RGB rows of `images` (u8 CHW each, already corrupted).
-    fn rgb_rows(&self, images: &[Vec<u8>], side: usize, out: &mut SensorRows) -> Result<()> {
+    /// RGB rows of `images` (u8 CHW each, already corrupted); with the
+    /// probes, `classes` (when given) gets each image's decoder classes.
+    fn rgb_rows(
+        &self,
+        images: &[Vec<u8>],
+        side: usize,
+        out: &mut SensorRows,
+        mut classes: Option<&mut Vec<u8>>,
+    ) -> Result<()> {
         let dev = Device::Cpu;
         let mut buf = Vec::new();
         for chunk in images.chunks(self.batch.max(1)) {
@@ -133,7 +151,7 @@ impl Producers<'_> {
             }
             let x = Tensor::from_slice(&buf, (chunk.len(), 3, side, side), &dev)?;
             let e = if self.probes {
-                let (e, q) = rgb_probes(self.seg, &x)?;
+                let (e, q) = rgb_probes_with(self.seg, &x, classes.as_deref_mut())?;
                 out.probes.extend(q);
                 e
             } else {
@@ -175,6 +193,16 @@ impl Producers<'_> {
 /// definition of the RGB probes, for the bank, the policy server and the
 /// bench.
 pub fn rgb_probes(seg: &SegNet, x: &Tensor) -> Result<(Tensor, Vec<f32>)> {
+    rgb_probes_with(seg, x, None)
+}
+
+/// [`rgb_probes`]; `classes`, when given, gets the [`decoder_classes`] of
+/// the entropy probe's decoder pass (`[B, H * W]` appended).
+fn rgb_probes_with(
+    seg: &SegNet,
+    x: &Tensor,
+    classes: Option<&mut Vec<u8>>,
+) -> Result<(Tensor, Vec<f32>)> {
     let (e, stats) = seg.embed_with_appearance(x)?;
     let e = e.detach();
     let stats = stats.detach();
@@ -188,7 +216,11 @@ pub fn rgb_probes(seg: &SegNet, x: &Tensor) -> Result<(Tensor, Vec<f32>)> {
     }
     // [B, C, H, W] -> [B]: models::health::mean_entropy in one pass, with a
     // vectorised exp (ops::entropy).
-    let entropy = crate::ops::entropy::mean_entropy(&seg.decode(&e)?.detach())?;
+    let logits = seg.decode(&e)?.detach();
+    let entropy = crate::ops::entropy::mean_entropy(&logits)?;
+    if let Some(classes) = classes {
+        classes.extend(decoder_classes(&logits)?);
+    }
     let stats = stats.to_vec2::<f32>()?;
     let mut q = Vec::with_capacity(b * RGB_PROBES);
     for (h, s) in entropy.iter().zip(&stats) {
@@ -196,6 +228,40 @@ pub fn rgb_probes(seg: &SegNet, x: &Tensor) -> Result<(Tensor, Vec<f32>)> {
         q.extend_from_slice(s);
     }
     Ok((e, q))
+}
+
+/// The seg decoder's class of every pixel of f32 `logits` `[B, C, H, W]`:
+/// `[B * H * W]`, sample-major, the first largest logit's class (NaN is
+/// never taken over a number): candle's `argmax(1)` to `u8`, bit for bit
+/// (`tests/ops.rs`), without its strided single-threaded fold. Samples run
+/// in parallel.
+pub fn decoder_classes(logits: &Tensor) -> Result<Vec<u8>> {
+    let (b, c, h, w) = logits.dims4()?;
+    let px = h * w;
+    if c == 0 || c > 256 {
+        return Err(Error::Compute(format!(
+            "decoder classes: {c} classes (1-256 fit a u8)"
+        )));
+    }
+    let logits = logits.contiguous()?;
+    let mut out = vec![0u8; b * px];
+    crate::ops::cpu::with_f32_slices(&[&logits], "decoder_classes", |s| {
+        out.par_chunks_mut(px.max(1))
+            .zip(s[0].par_chunks(c * px.max(1)))
+            .for_each(|(dst, x)| {
+                let mut best = x[..px].to_vec();
+                for k in 1..c {
+                    let plane = &x[k * px..(k + 1) * px];
+                    for ((m, class), &v) in best.iter_mut().zip(dst.iter_mut()).zip(plane) {
+                        if *m < v {
+                            *m = v;
+                            *class = k as u8;
+                        }
+                    }
+                }
+            });
+    })?;
+    Ok(out)
 }
 
 /// The head's probe input `[B, RGB_PROBES + DEPTH_PROBES]` of `rows`, one
@@ -267,10 +333,11 @@ pub fn build_on(
     // A whole number of batches per step: the same batches as
     // `extract_features`, so clean rows are bit-identical to its cache.
     let step_len = p.batch.max(1) * (STEP / p.batch.max(1)).max(1);
+    let mut classes = Vec::new();
     let (mut rgb, mut depth) = match clean {
         Some(c) => clean_rows_of(p, images, c, step_len)?,
         None => (
-            clean_rgb_rows(p, images, step_len)?,
+            clean_rgb_rows(p, images, step_len, Some(&mut classes))?,
             clean_depth_rows(p, images, step_len)?,
         ),
     };
@@ -293,7 +360,7 @@ pub fn build_on(
                     im
                 })
                 .collect();
-            p.rgb_rows(&ims, side, &mut rgb)?;
+            p.rgb_rows(&ims, side, &mut rgb, None)?;
         }
     }
     for slot in depth_slots {
@@ -317,12 +384,22 @@ pub fn build_on(
         rgb,
         rgb_slots: rgb_slots.iter().map(|s| s.name.clone()).collect(),
         depth_slots: depth_slots.iter().map(|s| s.name.clone()).collect(),
+        classes,
     })
 }
 
 /// RGB rows of every clean sample, then the blank row alone, in steps of
-/// `step_len` samples (whole batches): [`build`]'s batches.
-fn clean_rgb_rows(p: &Producers<'_>, images: &Images, step_len: usize) -> Result<SensorRows> {
+/// `step_len` samples (whole batches): [`build`]'s batches. With the
+/// probes and `p.classes`, `classes` gets the clean samples' decoder classes.
+fn clean_rgb_rows(
+    p: &Producers<'_>,
+    images: &Images,
+    step_len: usize,
+    mut classes: Option<&mut Vec<u8>>,
+) -> Result<SensorRows> {
+    if !p.classes {
+        classes = None;
+    }
     let px = images.side * images.side;
     let mut rgb = SensorRows::default();
     let all: Vec<usize> = (0..images.n).collect();
@@ -331,9 +408,9 @@ fn clean_rgb_rows(p: &Producers<'_>, images: &Images, step_len: usize) -> Result
             .iter()
             .map(|&i| images.rgb[i * 3 * px..(i + 1) * 3 * px].to_vec())
             .collect();
-        p.rgb_rows(&ims, images.side, &mut rgb)?;
+        p.rgb_rows(&ims, images.side, &mut rgb, classes.as_deref_mut())?;
     }
-    p.rgb_rows(&[vec![0u8; 3 * px]], images.side, &mut rgb)?;
+    p.rgb_rows(&[vec![0u8; 3 * px]], images.side, &mut rgb, None)?;
     Ok(rgb)
 }
 
@@ -386,7 +463,7 @@ fn clean_rows_of(
         // The appearance statistics need the encoder's activations, not just
         // the stored embeddings: encode the clean rows again, in `build`'s
         // batches, so the embeddings keep their bits.
-        rgb = clean_rgb_rows(p, images, step_len)?;
+        rgb = clean_rgb_rows(p, images, step_len, None)?;
     }
     if depth.probe_dim == 0 {
         depth.probes = (0..n)
@@ -414,6 +491,7 @@ impl SensorBank {
             rgb: part(&self.rgb),
             rgb_slots: Vec::new(),
             depth_slots: Vec::new(),
+            classes: self.classes.clone(),
         }
     }
 
@@ -543,6 +621,7 @@ mod tests {
             depth: &depth,
             probes: true,
             decoder: true,
+            classes: false,
             max_depth_m: 50.0,
             batch: 2,
         };
@@ -582,9 +661,81 @@ mod tests {
                 );
             }
         }
+        // A bank asked for the classes keeps its decoder pass's: those of
+        // decoding its clean embeddings again in the same batches; the rows
+        // are the same with or without.
+        let with_classes = Producers { classes: true, ..p };
+        let kept = build(&with_classes, &ims, &rgb_slots, &depth_slots).unwrap();
+        let whole = build(&p, &ims, &rgb_slots, &depth_slots).unwrap();
+        assert!(whole.classes.is_empty());
+        assert_eq!(
+            SensorBank {
+                classes: Vec::new(),
+                ..kept.clone()
+            },
+            whole
+        );
+        let px = 128 * 128;
+        let mut again = Vec::new();
+        for first in (0..5).step_by(2) {
+            let b = 2.min(5 - first);
+            let e = Tensor::from_slice(
+                &whole.rgb.values[first * whole.rgb.dim..(first + b) * whole.rgb.dim],
+                (b, whole.rgb.dim),
+                &Device::Cpu,
+            )
+            .unwrap();
+            again.extend(decoder_classes(&seg.decode(&e).unwrap()).unwrap());
+        }
+        assert_eq!(kept.classes.len(), 5 * px);
+        assert_eq!(kept.classes, again);
+        // Not for a bare bank (no decoder pass), nor clean rows taken from another.
+        let bare_classes = Producers {
+            probes: false,
+            ..with_classes
+        };
+        assert!(build(&bare_classes, &ims, &[], &[])
+            .unwrap()
+            .classes
+            .is_empty());
+        let clean = build(&p, &ims, &[], &[]).unwrap();
+        let on = build_on(&with_classes, &ims, Some(clean), &rgb_slots, &depth_slots).unwrap();
+        assert!(on.classes.is_empty());
+
         // Clean rows of other images are refused, not mixed in.
         let other = build(&p, &images(4, 128), &[], &[]).unwrap();
         let err = build_on(&p, &ims, Some(other), &rgb_slots, &depth_slots).unwrap_err();
         assert!(err.to_string().contains("clean rows of 4 samples"), "{err}");
+    }
+
+    /// `decoder_classes` is candle's `argmax(1)` as `u8`: ties (the first
+    /// class wins), NaN logits, a non-contiguous input, a short plane.
+    #[test]
+    fn decoder_classes_are_candles_argmax() {
+        use candle_core::DType;
+        let mut rng = Rng::new(5);
+        for (b, c, h, w) in [(3, 8, 16, 16), (2, 5, 3, 7), (1, 1, 4, 4)] {
+            // Logits on a coarse grid, so that ties are frequent; some NaN.
+            let v: Vec<f32> = (0..b * c * h * w)
+                .map(|_| match rng.below(40) {
+                    0 => f32::NAN,
+                    k => (k % 4) as f32,
+                })
+                .collect();
+            let x = Tensor::from_vec(v, (b, c, h, w), &Device::Cpu).unwrap();
+            let t = x.transpose(2, 3).unwrap();
+            for x in [x, t] {
+                let want = x
+                    .argmax(1)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_dtype(DType::U8)
+                    .unwrap()
+                    .to_vec1::<u8>()
+                    .unwrap();
+                assert_eq!(decoder_classes(&x).unwrap(), want, "{:?}", x.dims());
+            }
+        }
     }
 }

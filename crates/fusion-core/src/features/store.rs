@@ -376,5 +376,6 @@ fn read_rows(path: &Path, k: &str) -> Result<Option<SensorBank>> {
         rgb,
         rgb_slots,
         depth_slots,
+        classes: Vec::new(),
     }))
 }

@@ -578,6 +578,7 @@ fn bank_producers<'a>(cfg: &FusionTrainConfig, producers: &'a Producers) -> bank
         depth: &producers.depth,
         probes: cfg.head.mode == fusion::FusionMode::HealthConditional,
         decoder: producers.decoder,
+        classes: false,
         max_depth_m: cfg.depth.max_depth_m,
         batch: cfg.extract_batch,
     }
