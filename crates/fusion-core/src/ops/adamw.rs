@@ -105,7 +105,7 @@ fn par_step(u: Update, t: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
         .for_each(|(((t, m), v), g)| step_chunk(u, t, m, v, g));
 }
 
-super::simd::avx512_fn! {
+super::simd::vector_fn! {
     /// The update of a chunk (see [`step_in_place`]): the new moments, and
     /// the variable from them.
     fn step_chunk(u: Update, t: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {

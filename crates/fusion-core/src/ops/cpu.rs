@@ -9,7 +9,7 @@ use std::ops::Range;
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, Layout, Result, Storage, Tensor};
 
-use super::simd::avx512_fn;
+use super::simd::vector_fn;
 
 /// The f32 elements of a contiguous CPU storage.
 pub fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str, what: &str) -> Result<&'a [f32]> {
@@ -299,7 +299,7 @@ pub fn lane_sum(v: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
-avx512_fn! {
+vector_fn! {
     /// `g = grad * (y > 0)` when `relu`, else a copy of `grad`; also adds each
     /// channel's sum of `g` to `db` (`g` and `grad` are `[c, n]`).
     pub fn relu_grad_and_bias(
@@ -403,7 +403,7 @@ pub fn is_subnormal_or_zero(v: f32) -> bool {
     v.abs() < f32::MIN_POSITIVE
 }
 
-avx512_fn! {
+vector_fn! {
     /// `max(y, 0)` in place, with subnormal results flushed to 0 ([`flush`]).
     pub fn relu_in_place(y: &mut [f32]) {
         for v in y {

@@ -25,7 +25,7 @@ use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use std::sync::Mutex;
 
 use super::cpu::{f32_slice, par_ranges, par_zeroed};
-use super::simd::avx512_fn;
+use super::simd::vector_fn;
 
 const NAME: &str = "fusion-pixel-cross-entropy";
 
@@ -167,7 +167,7 @@ fn ce_kernel(
     total
 }
 
-avx512_fn! {
+vector_fn! {
     /// Weighted NLL sum of one sample's pixels: `zb` its `[C, n]` logits, `tb`
     /// its `n` class ids, `weights` the class weights (or all 1). With `db`
     /// (`[C, n]`) also `db = scale w[t] (softmax - onehot)` in the same pass,

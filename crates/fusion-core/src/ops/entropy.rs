@@ -20,7 +20,7 @@ use rayon::prelude::*;
 
 use super::cpu::with_f32_slices;
 use super::exp::exp;
-use super::simd::avx_fn;
+use super::simd::vector_fn;
 
 /// Per-pixel entropy (nats) of the class softmax of f32 CPU `logits`
 /// `[B, C, H, W]`: `[B, H * W]`. Samples run in parallel, each on its own.
@@ -46,7 +46,7 @@ pub fn mean_entropy(logits: &Tensor) -> Result<Vec<f32>> {
     pixel_entropy(logits)?.mean(1)?.to_vec1::<f32>()
 }
 
-avx_fn! {
+vector_fn! {
     /// One sample: `x` is `[C, px]`, `dst` `[px]`.
     fn sample_entropy(x: &[f32], c: usize, px: usize, dst: &mut [f32]) {
         // Per-pixel class values of a strip of pixels at once, so the loops over

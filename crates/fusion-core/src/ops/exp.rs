@@ -15,10 +15,10 @@
 //!
 //! Every operation is a plain f32 or i32 one with no branches, so the loop
 //! vectorises; Rust never fuses or reorders float operations, so the
-//! AVX-512, AVX2 and baseline copies ([`super::simd::avx_fn!`]) give the same
+//! AVX-512, AVX2 and baseline copies ([`super::simd::vector_fn!`]) give the same
 //! bits as the scalar [`exp`].
 
-use super::simd::avx_fn;
+use super::simd::vector_fn;
 
 /// Inputs are clamped to this range: below it `e^x` rounds to 0 in f32,
 /// above it to infinity.
@@ -66,7 +66,7 @@ pub fn exp(x: f32) -> f32 {
     e * pow2(n1) * pow2(n2)
 }
 
-avx_fn! {
+vector_fn! {
     /// `x[i] = e^x[i]` for every element ([`exp`]'s bits).
     pub fn exp_in_place(x: &mut [f32]) {
         for v in x.iter_mut() {

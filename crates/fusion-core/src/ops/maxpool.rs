@@ -21,7 +21,7 @@ use candle_core::{
 };
 
 use super::cpu::par_zeroed;
-use super::simd::avx512_fn;
+use super::simd::vector_fn;
 
 /// Max-pool of the paper's depth net: kernel 2, stride 2.
 pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
@@ -150,7 +150,7 @@ fn argmax4<T: num_like::Float>(v: [T; 4]) -> (usize, T) {
     (best, best_v)
 }
 
-avx512_fn! {
+vector_fn! {
     /// Kernel 2, stride 2 forward of one plane (the depth net's pools): two
     /// input rows per output row, no index arithmetic per window.
     fn fwd_plane_2x2[T: num_like::Float](plane: &[T], w: usize, ho: usize, wo: usize, o: &mut [T]) {
@@ -168,7 +168,7 @@ avx512_fn! {
     }
 }
 
-avx512_fn! {
+vector_fn! {
     /// Kernel 2, stride 2 backward of one plane: each output's gradient goes to
     /// its window's argmax (windows do not overlap, so every input element of
     /// the covered rows is written once).
@@ -446,8 +446,8 @@ mod tests {
                 .collect();
             let (ho, wo) = op.out_size(h, w).unwrap();
             let g: Vec<f32> = (0..2 * ho * wo).map(|i| i as f32 + 1.0).collect();
-            // Both copies of the avx512_fn! kernels: the AVX-512 one (on
-            // this machine) and the portable one.
+            // The vector_fn! kernels' widest copy on this CPU and the
+            // portable one.
             let run = |portable: bool| {
                 crate::ops::simd::FORCE_PORTABLE.store(portable, Ordering::Relaxed);
                 let out = (
