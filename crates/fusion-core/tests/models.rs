@@ -739,6 +739,12 @@ fn a_gated_rgb_row_steers_by_the_depth_net_and_every_other_row_by_the_head() {
     // [RGB replaced, head, prior], and of the rows with both gated:
     // [depth trusted, RGB trusted, neither].
     let (mut cases, mut double) = ([0usize; 3], [0usize; 3]);
+    let prior_rows = flat(
+        out.prior
+            .as_ref()
+            .expect("a gated head says which rows steered the prior"),
+    );
+    assert_eq!(prior_rows.len(), b);
     for i in 0..b {
         let (depth_gated, rgb_gated) = (margins[2 * i] > 0.0, margins[2 * i + 1] > 0.0);
         // The sensor the double-failure rule trusts, as far out as a dead one?
@@ -753,6 +759,11 @@ fn a_gated_rgb_row_steers_by_the_depth_net_and_every_other_row_by_the_head() {
             dead(score_e, gate.rgb_blank_score)
         };
         let untrusted = depth_gated && rgb_gated && as_dead;
+        assert_eq!(
+            prior_rows[i],
+            f32::from(u8::from(untrusted)),
+            "row {i}: the prior flag"
+        );
         if depth_gated && rgb_gated {
             double[if untrusted {
                 2

@@ -174,6 +174,9 @@ pub struct HeadOut {
     pub scale: Option<Vec<f64>>,
     /// Health gate margins `[depth, RGB]` per sample (> 0: gated).
     pub gate: Option<Vec<Vec<f64>>>,
+    /// Per sample 1 where the gated head trusted no sensor and steered the
+    /// prior, else 0.
+    pub prior: Option<Vec<f64>>,
     /// Cross-sensor disagreement per sample ([`disagreement`]); set by the
     /// catalogue for the first seed of each model entry.
     pub disagreement: Option<Vec<f64>>,
@@ -207,6 +210,7 @@ pub fn predict(head: &FusionHead, bank: &SensorBank, picks: &[(Pick, Pick)]) -> 
             None => None,
         },
         gate: out.gate.as_ref().map(rows_of).transpose()?,
+        prior: out.prior.as_ref().map(col).transpose()?,
         disagreement: None,
     })
 }
@@ -588,15 +592,18 @@ pub fn run(inp: &Inputs<'_>) -> Result<Catalogue> {
             continue;
         };
         for (ci, c) in cases.iter().enumerate() {
-            let Some(g) = &outs[ci][hi].gate else {
+            let out = &outs[ci][hi];
+            let Some(g) = &out.gate else {
                 continue;
             };
+            let prior = out.prior.as_deref().unwrap_or_default();
             gate.push(GateRate {
                 model: inp.models[e].clone(),
                 failure: c.name.clone(),
                 samples: g.len(),
                 depth: fired(g, 0),
                 rgb: fired(g, 1),
+                prior: prior.iter().filter(|&&p| p > 0.5).count() as f64 / g.len().max(1) as f64,
             });
         }
     }

@@ -484,6 +484,11 @@ pub struct GateRate {
     /// Fraction of samples whose depth / RGB gate fired (margin above 0).
     pub depth: f64,
     pub rgb: f64,
+    /// Fraction of samples that steered the prior: both gates fired and the
+    /// sensor the double-failure rule kept scored at least its blank input.
+    /// Reports written before the rule have none (read as 0).
+    #[serde(default)]
+    pub prior: f64,
 }
 
 fn opt3(v: Option<f64>) -> String {
@@ -567,19 +572,20 @@ impl Catalogue {
                 "\n## Health gate\n\nFraction of samples whose depth / RGB gate fired (score above its threshold: \
                  the input is replaced by the blank one, except that with both fired the double-failure rule keeps \
                  the less anomalous sensor's; first seed of each gated head; its threshold lets a fraction \
-                 `gate_false_alarm` of the clean training frames through as false alarms). `none`: \
-                 false alarms on the clean {} test set.\n",
+                 `gate_false_alarm` of the clean training frames through as false alarms), and of samples that \
+                 steered the prior (both fired and the kept sensor as far out as its own blank input: no sensor \
+                 to trust, the clean training rows' mean steer). `none`: false alarms on the clean {} test set.\n",
                 self.base_weather
             );
             let _ = writeln!(
                 w,
-                "| model | failure | samples | depth gated | RGB gated |\n|---|---|---:|---:|---:|"
+                "| model | failure | samples | depth gated | RGB gated | prior |\n|---|---|---:|---:|---:|---:|"
             );
             for g in &self.gate {
                 let _ = writeln!(
                     w,
-                    "| {} | {} | {} | {:.3} | {:.3} |",
-                    g.model, g.failure, g.samples, g.depth, g.rgb
+                    "| {} | {} | {} | {:.3} | {:.3} | {:.3} |",
+                    g.model, g.failure, g.samples, g.depth, g.rgb, g.prior
                 );
             }
         }

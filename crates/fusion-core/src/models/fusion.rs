@@ -61,7 +61,7 @@
 //! columns (depth, embedding): M_D, M_E for `multiplier`, the gates for
 //! `weighted-sum`; `conditional` `[B, S]`: the vector C.
 
-use candle_core::{bail, Result, Tensor, D};
+use candle_core::{bail, DType, Result, Tensor, D};
 use candle_nn::{linear, Init, Linear, Module, VarBuilder, VarMap};
 use serde::{Deserialize, Serialize};
 
@@ -185,6 +185,10 @@ pub struct FusionOutput {
     /// score minus its threshold; > 0: the sensor was gated (a health head
     /// with `gate_false_alarm`).
     pub gate: Option<Tensor>,
+    /// `[B, 1]`, 1 where no sensor was trusted and the frame steered the
+    /// prior, else 0 (a gated health head; docs/models.md, "No sensor to
+    /// trust").
+    pub prior: Option<Tensor>,
 }
 
 /// A batch's losses and gradients from [`FusionHead::fused_step`].
@@ -486,8 +490,9 @@ impl HealthConsts {
         let thresholds = Tensor::cat(&[&g.depth_threshold, &g.rgb_threshold], 0)?; // [2]
         let medians = Tensor::cat(&[&g.depth_median, &g.rgb_median], 0)?; // [2]
         let blank = Tensor::cat(&[&g.depth_blank_score, &g.rgb_blank_score], 0)?; // [2]
-                                                                                  // Float-order slack: a blank input's score in another batch may
-                                                                                  // differ from the fit's in the last bits.
+
+        // Float-order slack: a blank input's score in another batch may
+        // differ from the fit's in the last bits.
         let dead = (&blank - (blank.abs()? * BLANK_SCORE_SLACK)?)?; // [2]
         let spread = (&thresholds - &medians)?.maximum(health::SPREAD_FLOOR)?; // [2]
         let scores = self.gate_scores(d, e, q)?; // [B, 2]
@@ -499,7 +504,8 @@ impl HealthConsts {
         let rgb_less = normalised
             .narrow(1, 1, 1)?
             .lt(&normalised.narrow(1, 0, 1)?)?; // u8 [B, 1]
-                                                // Trusted: both gated and RGB the less anomalous.
+
+        // Trusted: both gated and RGB the less anomalous.
         let trust_rgb = (&failed_d * &rgb_less)?;
         // Failed and not trusted.
         let replace_e = failed_e.gt(&trust_rgb)?;
@@ -1205,6 +1211,9 @@ impl FusionHead {
             _ => (depth, embedding, probes, None, None),
         };
         let gate = gated.map(|x| x.margin.clone());
+        let prior_rows = gated
+            .map(|x| x.untrusted.to_dtype(DType::F32))
+            .transpose()?;
         let rgb_replaced = gated.map(|x| &x.rgb_replaced);
         let (raw_depth, raw_embedding) = (depth, embedding);
         let (depth, embedding) = match &self.standardise {
@@ -1297,6 +1306,7 @@ impl FusionHead {
             health,
             log_scale: None,
             gate,
+            prior: prior_rows,
         };
         Ok((out, x))
     }
