@@ -134,6 +134,20 @@ pub fn spd_inverse(a: &[f64], d: usize) -> Option<Vec<f64>> {
     Some(inv)
 }
 
+/// The mean of rows `rows` of `values` (`dim` columns), in f64, summed in
+/// row order.
+fn row_mean(values: &[f32], dim: usize, rows: &[usize]) -> Vec<f64> {
+    let mut mean = vec![0f64; dim];
+    for &i in rows {
+        for (m, &x) in mean.iter_mut().zip(&values[i * dim..(i + 1) * dim]) {
+            *m += f64::from(x);
+        }
+    }
+    let n = rows.len() as f64;
+    mean.iter_mut().for_each(|m| *m /= n);
+    mean
+}
+
 /// Fits [`Gaussian`] to rows `rows` of `values` (`dim` columns).
 pub fn fit_gaussian(values: &[f32], dim: usize, rows: &[usize]) -> Result<Gaussian> {
     if rows.is_empty() || dim == 0 {
@@ -142,13 +156,7 @@ pub fn fit_gaussian(values: &[f32], dim: usize, rows: &[usize]) -> Result<Gaussi
         ));
     }
     let n = rows.len() as f64;
-    let mut mean = vec![0f64; dim];
-    for &i in rows {
-        for (m, &x) in mean.iter_mut().zip(&values[i * dim..(i + 1) * dim]) {
-            *m += f64::from(x);
-        }
-    }
-    mean.iter_mut().for_each(|m| *m /= n);
+    let mean = row_mean(values, dim, rows);
     let mut cov = vec![0f64; dim * dim];
     let mut centred = vec![0f64; dim];
     for &i in rows {
@@ -325,13 +333,7 @@ pub fn fit_cross(
         ));
     }
     let n = rows.len() as f64;
-    let mut mu_d = vec![0f64; dd];
-    for &i in rows {
-        for (m, &x) in mu_d.iter_mut().zip(&depth[i * dd..(i + 1) * dd]) {
-            *m += f64::from(x);
-        }
-    }
-    mu_d.iter_mut().for_each(|m| *m /= n);
+    let mu_d = row_mean(depth, dd, rows);
     let mu_e: Vec<f64> = emb_g.mean.iter().map(|&m| f64::from(m)).collect();
     // C_de [dd, de].
     let mut c_de = vec![0f64; dd * de];
