@@ -369,15 +369,14 @@ fn the_cross_sensor_signal_sees_a_swapped_pair_and_matches_its_scalar_form() {
     };
     let (vm, head) = build(3, |vb| FusionHead::new(&cfg, vb));
     head.set_health_fit(&vm, &f).unwrap();
-    let et = Tensor::from_slice(&e, (n, de), &Device::Cpu).unwrap();
     let dt = Tensor::from_slice(&d, (n, dd), &Device::Cpu).unwrap();
-    let h = flat(
-        &head
-            .forward_with_probes(&dt, &et, Some(&q))
-            .unwrap()
-            .health
-            .unwrap(),
-    );
+    // The head's health signals with these embeddings beside the depth rows.
+    let health_with = |emb: &[f32]| {
+        let et = Tensor::from_slice(emb, (n, de), &Device::Cpu).unwrap();
+        let out = head.forward_with_probes(&dt, &et, Some(&q)).unwrap();
+        flat(&out.health.unwrap())
+    };
+    let h = health_with(&e);
     // The head's candle path is the fit's f64 path, standardised.
     for r in [0, 17, n - 1] {
         let raw = f.raw_signals(
@@ -399,14 +398,7 @@ fn the_cross_sensor_signal_sees_a_swapped_pair_and_matches_its_scalar_form() {
     let shifted: Vec<f32> = (0..n)
         .flat_map(|r| e[((r + 1) % n) * de..][..de].to_vec())
         .collect();
-    let st = Tensor::from_slice(&shifted, (n, de), &Device::Cpu).unwrap();
-    let hs = flat(
-        &head
-            .forward_with_probes(&dt, &st, Some(&q))
-            .unwrap()
-            .health
-            .unwrap(),
-    );
+    let hs = health_with(&shifted);
     let col = |v: &[f32], k: usize| -> Vec<f32> { v.chunks(N_SIGNALS).map(|r| r[k]).collect() };
     let (clean, swapped) = (col(&h, CROSS_SIGNAL), col(&hs, CROSS_SIGNAL));
     let clean_max = clean.iter().copied().fold(f32::MIN, f32::max);
