@@ -238,6 +238,50 @@ fn report_recomputes_from_predictions_and_is_deterministic() {
 }
 
 #[test]
+fn a_gated_heads_ablation_cells_say_what_its_gate_did() {
+    // The paper's table and the traces need their heads beside it.
+    let t = CiRuns::with_heads(&["conditional", "multiplier", "health-gate"]);
+    let cfg = t.config("eval.toml", |s| {
+        eval_with_models(&s, &["conditional", "multiplier", "health, gated"], 30)
+            .replace("enabled = true", "enabled = false")
+            .replace("/eval\"", "/eval-gate\"")
+    });
+    ok(evaluate(&cfg));
+    let out = t.runs().join("eval-gate");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let mut cells = 0;
+    for row in report["ablation"].as_array().unwrap() {
+        let gated = row["model"] == "health, gated";
+        for c in row["cells"].as_array().unwrap() {
+            let Some(g) = c.get("gate") else {
+                assert!(!gated, "a gated head's cell without its gate: {c}");
+                continue;
+            };
+            assert!(gated, "{} has no gate: {c}", row["model"]);
+            cells += 1;
+            let share = |k: &str| g[k].as_f64().unwrap();
+            for k in ["depth", "rgb", "prior"] {
+                assert!((0.0..=1.0).contains(&share(k)), "{k}: {c}");
+            }
+            // A blanked sensor scores its blank input: always gated.
+            match c["sensors"].as_str().unwrap() {
+                "depth-only" => assert_eq!(share("rgb"), 1.0, "{c}"),
+                "rgb-only" => assert_eq!(share("depth"), 1.0, "{c}"),
+                _ => {}
+            }
+            // The prior needs both sensors gated.
+            assert!(share("prior") <= share("depth").min(share("rgb")), "{c}");
+        }
+    }
+    // Every weather under every sensor configuration.
+    let sets = report["inputs"]["test_sets"].as_array().unwrap().len();
+    assert_eq!(cells, sets * 3);
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("## Health gate on the test sets"), "{md}");
+}
+
+#[test]
 fn a_health_head_without_its_fit_is_refused() {
     let t = trained();
     let head = t.runs().join("fusion-health/seed-1/fusion.safetensors");

@@ -142,7 +142,7 @@ fn open_loop(ev: &Evaluation<'_>, out: &Path) -> Result<Predictions> {
         for (si, set) in ev.sets.iter().enumerate() {
             let t = targets(set);
             for &sensors in &ev.cfg.sensors {
-                let (steer, mult) = predict(&h.head, set, sensors)?;
+                let (steer, mult, gate) = predict(&h.head, set, sensors)?;
                 check_finite(&steer, &h.path, set, sensors)?;
                 for (i, (&target, &pred)) in t.iter().zip(&steer).enumerate() {
                     let id = set.dataset.sample(i).expect("sample index in range");
@@ -164,12 +164,26 @@ fn open_loop(ev: &Evaluation<'_>, out: &Path) -> Result<Predictions> {
                         me,
                     ])?;
                 }
-                preds.insert((h.entry, h.seed, si, sensors), (steer, mult));
+                preds.insert((h.entry, h.seed, si, sensors), (steer, mult, gate));
             }
         }
     }
     csv.write(out)?;
     Ok(preds)
+}
+
+/// The mean of the seeds' gate shares (`None` unless every seed has one).
+fn mean_gate_share(shares: impl Iterator<Item = Option<GateShare>>) -> Option<GateShare> {
+    let shares: Vec<GateShare> = shares.collect::<Option<_>>()?;
+    let n = shares.len();
+    (n > 0).then(|| {
+        let mean = |f: fn(&GateShare) -> f64| shares.iter().map(f).sum::<f64>() / n as f64;
+        GateShare {
+            depth: mean(|g| g.depth),
+            rgb: mean(|g| g.rgb),
+            prior: mean(|g| g.prior),
+        }
+    })
 }
 
 /// The paper's table: the main model's first seed, the best cell of each
@@ -184,7 +198,7 @@ fn paper_table(ev: &Evaluation<'_>, main: usize, preds: &Predictions) -> HuberTa
     let mut cells = Vec::new();
     for &sensors in &ev.cfg.sensors {
         for (si, set) in ev.sets.iter().enumerate() {
-            let (steer, _) = &preds[&(main, main_seed, si, sensors)];
+            let (steer, _, _) = &preds[&(main, main_seed, si, sensors)];
             cells.push(HuberCell {
                 sensors: sensors.name().into(),
                 weather: weather_name(set),
@@ -403,15 +417,20 @@ fn ablation(ev: &Evaluation<'_>, preds: &Predictions) -> Result<Vec<AblationRow>
         let mut cells = Vec::new();
         for (si, set) in sets.iter().enumerate() {
             for &sensors in &cfg.sensors {
-                let losses: Vec<f64> = seeds
+                let cell: Vec<_> = seeds
                     .iter()
-                    .map(|&s| huber(&preds[&(i, s, si, sensors)].0, &targets(set), 1.0) * 1e3)
+                    .map(|&s| &preds[&(i, s, si, sensors)])
+                    .collect();
+                let losses: Vec<f64> = cell
+                    .iter()
+                    .map(|p| huber(&p.0, &targets(set), 1.0) * 1e3)
                     .collect();
                 cells.push(AblationCell {
                     weather: weather_name(set),
                     sensors: sensors.name().into(),
                     mean_e3: losses.iter().sum::<f64>() / losses.len() as f64,
                     std_e3: std_dev(&losses),
+                    gate: mean_gate_share(cell.iter().map(|p| p.2)),
                 });
             }
         }
@@ -432,6 +451,7 @@ fn ablation(ev: &Evaluation<'_>, preds: &Predictions) -> Result<Vec<AblationRow>
                 sensors: sensors.name().into(),
                 mean_e3: huber(&pred, &targets(set), 1.0) * 1e3,
                 std_e3: 0.0,
+                gate: None,
             });
         }
     }

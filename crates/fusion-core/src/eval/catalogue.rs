@@ -27,7 +27,8 @@ use candle_core::Device;
 
 use super::metrics::{auroc, huber, laplace_coverage, std_dev};
 use super::report::{
-    CalibrationCell, Catalogue, CatalogueCell, CatalogueRow, DetectionRow, GateRate, Sensor,
+    CalibrationCell, Catalogue, CatalogueCell, CatalogueRow, DetectionRow, GateRate, GateShare,
+    Sensor,
 };
 use crate::error::Result;
 use crate::features::bank::{DepthDraw, Pick, RgbDraw, SensorBank, Slot};
@@ -386,6 +387,17 @@ fn fired(margins: &[Vec<f64>], k: usize) -> f64 {
     margins.iter().filter(|r| r[k] > 0.0).count() as f64 / margins.len().max(1) as f64
 }
 
+/// What a gated head's gate did on `out`'s samples (`None`: no gate).
+pub fn gate_share(out: &HeadOut) -> Option<GateShare> {
+    let g = out.gate.as_ref()?;
+    let prior = out.prior.as_deref().unwrap_or_default();
+    Some(GateShare {
+        depth: fired(g, 0),
+        rgb: fired(g, 1),
+        prior: prior.iter().filter(|&&p| p > 0.5).count() as f64 / g.len().max(1) as f64,
+    })
+}
+
 /// Per-sample distance from the per-column median of `clean`.
 fn deviation(clean: &[Vec<f64>], x: &[Vec<f64>]) -> Vec<f64> {
     let dim = clean.first().map_or(0, Vec::len);
@@ -593,17 +605,16 @@ pub fn run(inp: &Inputs<'_>) -> Result<Catalogue> {
         };
         for (ci, c) in cases.iter().enumerate() {
             let out = &outs[ci][hi];
-            let Some(g) = &out.gate else {
+            let Some(share) = gate_share(out) else {
                 continue;
             };
-            let prior = out.prior.as_deref().unwrap_or_default();
             gate.push(GateRate {
                 model: inp.models[e].clone(),
                 failure: c.name.clone(),
-                samples: g.len(),
-                depth: fired(g, 0),
-                rgb: fired(g, 1),
-                prior: prior.iter().filter(|&&p| p > 0.5).count() as f64 / g.len().max(1) as f64,
+                samples: out.steer.len(),
+                depth: share.depth,
+                rgb: share.rgb,
+                prior: share.prior,
             });
         }
     }

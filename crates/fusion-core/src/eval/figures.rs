@@ -226,7 +226,7 @@ pub fn multiplier_traces(
     let mut panels = Vec::new();
     let mut figure = Vec::new();
     for (si, sensors) in panels_spec {
-        let Some((_, Some(mult))) = preds.get(&(entry, seed, si, sensors)) else {
+        let Some((_, Some(mult), _)) = preds.get(&(entry, seed, si, sensors)) else {
             continue;
         };
         let set = &sets[si];

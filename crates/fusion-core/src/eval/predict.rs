@@ -10,13 +10,15 @@ use candle_core::{Device, Tensor};
 use super::artifacts::{Producers, TestSet};
 use super::catalogue;
 use super::metrics::Confusion;
+use super::report::GateShare;
 use crate::config::eval::Sensors;
 use crate::error::{Error, Result};
 use crate::features::bank::{decoder_classes, Pick};
 use crate::models::FusionHead;
 
-/// Steering predictions and, for multiplier heads, `[M_D, M_E]` per sample.
-pub type Prediction = (Vec<f64>, Option<Vec<[f64; 2]>>);
+/// Steering predictions, for multiplier heads `[M_D, M_E]` per sample, and
+/// for gated heads what the gate did.
+pub type Prediction = (Vec<f64>, Option<Vec<[f64; 2]>>, Option<GateShare>);
 /// Keyed by (model entry, seed, test set, sensors).
 pub type Predictions = BTreeMap<(usize, u64, usize, Sensors), Prediction>;
 
@@ -42,10 +44,11 @@ pub fn rows(n: usize, sensors: Sensors) -> Vec<(Pick, Pick)> {
 /// Predictions (and multipliers) of `head` on `set` under `sensors`.
 pub fn predict(head: &FusionHead, set: &TestSet, sensors: Sensors) -> Result<Prediction> {
     let out = catalogue::predict(head, &set.bank, &rows(set.bank.n, sensors))?;
+    let gate = catalogue::gate_share(&out);
     let mult = out
         .multipliers
         .map(|m| m.into_iter().map(|r| [r[0], r[1]]).collect());
-    Ok((out.steer, mult))
+    Ok((out.steer, mult, gate))
 }
 
 /// Refuses to let a non-finite prediction into a report: it names the

@@ -126,6 +126,18 @@ pub struct AblationCell {
     pub mean_e3: f64,
     /// Standard deviation over seeds (0 with one seed).
     pub std_e3: f64,
+    /// A gated head's gate on this cell's samples, mean over seeds.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gate: Option<GateShare>,
+}
+
+/// What a gated head's gate did on a set of samples: the fractions whose
+/// depth / RGB gate fired and that steered the prior.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GateShare {
+    pub depth: f64,
+    pub rgb: f64,
+    pub prior: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -331,6 +343,32 @@ impl Report {
                     let _ = write!(w, " {:.d$} +- {:.d$} |", c.mean_e3, c.std_e3);
                 }
                 let _ = writeln!(w);
+            }
+        }
+        let gated: Vec<_> = self
+            .ablation
+            .iter()
+            .flat_map(|r| r.cells.iter().map(move |c| (r, c)))
+            .filter_map(|(r, c)| c.gate.map(|g| (r, c, g)))
+            .collect();
+        if !gated.is_empty() {
+            let _ = writeln!(
+                w,
+                "\n## Health gate on the test sets\n\nThe ablation's cells of every gated head: the fraction of \
+                 samples whose depth / RGB gate fired and that steered the prior (both fired and the kept sensor as \
+                 far out as its own blank input), mean over seeds. A failed sensor is blanked, so `depth-only` has \
+                 RGB gated and `rgb-only` depth gated; in an unseen weather `rgb-only` is a double failure.\n"
+            );
+            let _ = writeln!(
+                w,
+                "| model | weather | sensors | depth gated | RGB gated | prior |\n|---|---|---|---:|---:|---:|"
+            );
+            for (r, c, g) in gated {
+                let _ = writeln!(
+                    w,
+                    "| {} | {} | {} | {:.3} | {:.3} | {:.3} |",
+                    r.model, c.weather, c.sensors, g.depth, g.rgb, g.prior
+                );
             }
         }
 
