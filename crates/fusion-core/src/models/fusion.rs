@@ -453,7 +453,8 @@ impl HealthConsts {
         let le = ((de_sq / de)? + 1.0)?.log()?; // [B, 1]
         let la = ((da_sq / na as f64)? + 1.0)?.log()?; // [B, 1]
         let ld = ((dd_sq / dd)? + 1.0)?.log()?; // [B, 1]
-                                                // d - (B e + c): what depth sees that the RGB embedding does not predict.
+
+        // d - (B e + c): what depth sees that the RGB embedding does not predict.
         let r = (d - e
             .matmul(&self.cross_weight.t()?)?
             .broadcast_add(&self.cross_bias)?)?;
@@ -530,6 +531,7 @@ impl HealthConsts {
             margin,
             rgb_replaced: replace_e,
             untrusted,
+            prior: g.prior_steer.clone(),
         })
     }
 }
@@ -549,11 +551,14 @@ struct Gated {
     /// least its blank input's score: no sensor is trusted, the frame steers
     /// the prior (the clean training rows' mean steer).
     untrusted: Tensor,
+    /// `[1]`: that prior.
+    prior: Tensor,
 }
 
 impl Gated {
-    /// `steer` `[B, 1]` with the untrusted frames' replaced by `prior` `[1]`.
-    fn with_prior(&self, prior: &Tensor, steer: &Tensor) -> Result<Tensor> {
+    /// `steer` `[B, 1]` with the untrusted frames' replaced by the prior.
+    fn with_prior(&self, steer: &Tensor) -> Result<Tensor> {
+        let prior = &self.prior;
         let shape = steer.shape();
         self.untrusted
             .broadcast_as(shape)?
@@ -1016,7 +1021,6 @@ impl FusionHead {
         // signals) through candle: nothing in it is trained, so it records
         // no graph.
         let (mut d, mut e, mut gated) = (depth.clone(), embedding.clone(), None);
-        let mut prior = None;
         let mut h = None;
         if let Head::HealthConditional { consts, .. } = &self.head {
             let Some(probes) = probes else {
@@ -1027,7 +1031,6 @@ impl FusionHead {
                 let x = consts.apply_gate(g, depth, embedding, probes)?;
                 (d, e, q) = (x.depth.clone(), x.embedding.clone(), x.probes.clone());
                 gated = Some(x);
-                prior = Some(&g.prior_steer);
             }
             let signals = consts.signals(&d, &e, &q)?;
             h = Some(
@@ -1047,15 +1050,15 @@ impl FusionHead {
         // Rows the head does not steer (none of them trains it): the depth
         // net's for a replaced RGB, the prior's for a frame with no sensor
         // to trust; as `forward_inner` does.
-        let fallback = match (&gated, prior) {
-            (Some(x), Some(prior)) => {
+        let fallback = match &gated {
+            Some(x) => {
                 let b1 = (b, 1);
-                let (mut mask, mut steer) = (x.untrusted.clone(), prior.broadcast_as(b1)?);
+                let (mut mask, mut steer) = (x.untrusted.clone(), x.prior.broadcast_as(b1)?);
                 if let Some(fb) = self.fallback() {
                     steer = x.rgb_replaced.where_cond(&fb.forward(depth)?, &steer)?;
                     mask = mask.maximum(&x.rgb_replaced)?;
                 }
-                steer = x.with_prior(prior, &steer)?;
+                steer = x.with_prior(&steer)?;
                 Some((
                     mask.flatten_all()?.to_vec1::<u8>()?,
                     steer.contiguous()?.flatten_all()?.to_vec1::<f32>()?,
@@ -1193,22 +1196,16 @@ impl FusionHead {
         // The health gate first: a gated sensor's raw input becomes the
         // blank one, and everything below sees only that.
         let gated_batch;
-        let (depth, embedding, probes, gated, prior) = match (&self.head, probes) {
+        let (depth, embedding, probes, gated) = match (&self.head, probes) {
             (Head::HealthConditional { consts, .. }, Some(q)) => match &consts.gate {
                 Some(g) => {
                     gated_batch = consts.apply_gate(g, depth, embedding, q)?;
                     let x = &gated_batch;
-                    (
-                        &x.depth,
-                        &x.embedding,
-                        Some(&x.probes),
-                        Some(x),
-                        Some(&g.prior_steer),
-                    )
+                    (&x.depth, &x.embedding, Some(&x.probes), Some(x))
                 }
-                None => (depth, embedding, probes, None, None),
+                None => (depth, embedding, probes, None),
             },
-            _ => (depth, embedding, probes, None, None),
+            _ => (depth, embedding, probes, None),
         };
         let gate = gated.map(|x| x.margin.clone());
         let prior_rows = gated
@@ -1293,11 +1290,11 @@ impl FusionHead {
             let depth_net = fallback.forward(ungated_depth)?; // [B, 5] -> [B, 1]
             steer = rgb_gated.where_cond(&depth_net, &steer)?;
         }
-        if let (Some(x), Some(prior)) = (gated, prior) {
+        if let Some(x) = gated {
             // Both sensors gated and even the less anomalous one as far out as
             // a dead sensor: neither is trusted, the frame steers the prior
             // (docs/models.md, "The double-failure rule").
-            steer = x.with_prior(prior, &steer)?;
+            steer = x.with_prior(&steer)?;
         }
         let out = FusionOutput {
             steer,
