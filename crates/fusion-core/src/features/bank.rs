@@ -337,7 +337,7 @@ pub fn build_on(
     let (mut rgb, mut depth) = match clean {
         Some(c) => clean_rows_of(p, images, c, step_len)?,
         None => (
-            clean_rgb_rows(p, images, step_len, Some(&mut classes))?,
+            clean_rgb_rows(p, images, step_len, p.classes.then_some(&mut classes))?,
             clean_depth_rows(p, images, step_len)?,
         ),
     };
@@ -390,16 +390,13 @@ pub fn build_on(
 
 /// RGB rows of every clean sample, then the blank row alone, in steps of
 /// `step_len` samples (whole batches): [`build`]'s batches. With the
-/// probes and `p.classes`, `classes` gets the clean samples' decoder classes.
+/// probes, `classes` (when given) gets the clean samples' decoder classes.
 fn clean_rgb_rows(
     p: &Producers<'_>,
     images: &Images,
     step_len: usize,
     mut classes: Option<&mut Vec<u8>>,
 ) -> Result<SensorRows> {
-    if !p.classes {
-        classes = None;
-    }
     let px = images.side * images.side;
     let mut rgb = SensorRows::default();
     let all: Vec<usize> = (0..images.n).collect();
