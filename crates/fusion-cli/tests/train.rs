@@ -867,9 +867,26 @@ fn a_gated_head_stores_its_gate_and_a_second_seed_reads_the_stored_bank() {
     let first = train("1");
     assert!(first.contains("computed, stored in"), "{first}");
     assert!(
-        first.contains("health gate at false-alarm budget 0.1: thresholds depth"),
+        first.contains(
+            "health gate at false-alarm budget 0.1 on the validation rows: thresholds depth"
+        ),
         "{first}"
     );
+    // The thresholds come from the clean validation rows, so at most the
+    // budget of those rows is gated, per sensor.
+    let validation = first
+        .split("clean rows gated (depth, RGB): ")
+        .nth(1)
+        .and_then(|rest| rest.split("validation ").nth(1))
+        .and_then(|rest| rest.split(';').next())
+        .unwrap_or_else(|| panic!("no validation rates in {first}"));
+    for rate in validation.split(", ") {
+        let rate: f64 = rate
+            .trim()
+            .parse()
+            .unwrap_or_else(|_| panic!("{validation}"));
+        assert!((0.0..=0.1).contains(&rate), "{validation}");
+    }
     assert!(first.contains("rgb-dark#0 "), "{first}");
     let second = train("2");
     assert!(second.contains("; read from "), "{second}");

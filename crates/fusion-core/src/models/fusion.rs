@@ -266,7 +266,7 @@ pub const HEALTH_PREFIX: &str = "health";
 struct GateConsts {
     depth_threshold: Tensor,
     rgb_threshold: Tensor,
-    /// The gate scores' medians on the clean training rows (the
+    /// The gate scores' medians on the clean calibration rows (the
     /// double-failure rule's scale, `health::normalised_margin`).
     depth_median: Tensor,
     rgb_median: Tensor,

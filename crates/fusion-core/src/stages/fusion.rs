@@ -28,6 +28,7 @@ use super::preamble::{mean_steer_baseline, open_training_data, TrainingData};
 use super::run_dir::{precheck, prepare, RunOptions};
 use crate::config::fusion::FusionTrainConfig;
 use crate::data::cache::CachePolicy;
+use crate::data::images::Split;
 use crate::data::Wanted;
 use crate::error::{Error, Result};
 use crate::eval::report::sig3;
@@ -389,23 +390,37 @@ fn gate_scores(head: &FusionHead, bank: &SensorBank, pairs: &[(Pick, Pick)]) -> 
     Ok(out)
 }
 
-/// Fits the health gate of a health head on the clean training rows
-/// `train` at false-alarm budget `fa` (docs/models.md, "The health gate")
-/// and sets it in `varmap`; returns a log line with the thresholds and how
-/// often each corruption slot trips the gate.
+/// Fits the health gate of a health head on the clean rows of the
+/// validation episodes at false-alarm budget `fa` (docs/models.md, "The
+/// health gate") and sets it in `varmap`; returns a log line with the
+/// thresholds, the clean rows gated on each split and how often each
+/// corruption slot trips the gate.
 fn fit_gate(
     head: &FusionHead,
     varmap: &VarMap,
     bank: &SensorBank,
-    train: &[usize],
+    split: &Split,
     fa: f64,
     prior_steer: f64,
 ) -> Result<String> {
-    let clean: Vec<(Pick, Pick)> = train
-        .iter()
-        .map(|&i| (Pick::Sample(i), Pick::Sample(i)))
-        .collect();
-    let s = gate_scores(head, bank, &clean)?;
+    let train = &split.train;
+    // Calibrated on episodes the health statistics were not fitted on (the
+    // validation split: other towns, other drives), so the budget is a
+    // false-alarm rate on new drives rather than on the rows the Gaussians
+    // were fitted to; only without a validation split on the training rows.
+    let calibration = if split.val.is_empty() {
+        &split.train
+    } else {
+        &split.val
+    };
+    let clean_scores = |rows: &[usize]| {
+        let pairs: Vec<(Pick, Pick)> = rows
+            .iter()
+            .map(|&i| (Pick::Sample(i), Pick::Sample(i)))
+            .collect();
+        gate_scores(head, bank, &pairs)
+    };
+    let s = clean_scores(calibration)?;
     let column = |c: usize| -> Vec<f32> { s.iter().skip(c).step_by(2).copied().collect() };
     let n = bank.n;
     // The blank inputs' own scores (each sensor's score reads its own inputs only).
@@ -460,8 +475,26 @@ fn fit_gate(
             fired as f64 / train.len().max(1) as f64
         ));
     }
+    // The clean false-alarm rates (depth, RGB) on both splits.
+    let mut clean = Vec::new();
+    for (name, rows) in [("training", train), ("validation", &split.val)] {
+        if rows.is_empty() {
+            continue;
+        }
+        let sc = clean_scores(rows)?;
+        let rate = |col: usize, thr: f32| {
+            let fired = sc.iter().skip(col).step_by(2).filter(|&&v| v > thr).count();
+            fired as f64 / rows.len() as f64
+        };
+        clean.push(format!(
+            "{name} {:.4}, {:.4}",
+            rate(0, fit.depth_threshold),
+            rate(1, fit.rgb_threshold)
+        ));
+    }
     Ok(format!(
-        "health gate at false-alarm budget {fa}: thresholds depth {:.3}, RGB {:.3} (clean medians {:.3}, {:.3}; blank inputs {:.3}, {:.3}; prior steer {:.4}); fires on training rows: {}",
+        "health gate at false-alarm budget {fa} on the {} rows: thresholds depth {:.3}, RGB {:.3} (clean medians {:.3}, {:.3}; blank inputs {:.3}, {:.3}; prior steer {:.4}); clean rows gated (depth, RGB): {}; fires on training rows: {}",
+        if std::ptr::eq(calibration, &split.val) { "validation" } else { "training" },
         fit.depth_threshold,
         fit.rgb_threshold,
         fit.depth_median,
@@ -469,6 +502,7 @@ fn fit_gate(
         fit.depth_blank_score,
         fit.rgb_blank_score,
         fit.prior_steer,
+        clean.join("; "),
         rates.join(", ")
     ))
 }
@@ -749,7 +783,7 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
         )?;
         head.set_health_fit(&varmap, &fit)?;
         if let Some(fa) = cfg.head.gate_false_alarm {
-            let line = fit_gate(&head, &varmap, &bank, &split.train, fa, mean_steer)?;
+            let line = fit_gate(&head, &varmap, &bank, &split, fa, mean_steer)?;
             if head.has_depth_net_fallback() {
                 head.set_gate_fallback(&varmap, &producers.depth.control_tensors())?;
             }
