@@ -841,6 +841,23 @@ fn gated_toml(f: &Fixture, run_dir: &Path, mode: &str, head: &str) -> String {
     )
 }
 
+/// The (depth, RGB) fractions of clean `split` rows the gate fires on, from
+/// fusion-train's gate log line.
+fn clean_rows_gated(log: &str, split: &str) -> Vec<f64> {
+    let rates = log
+        .split("clean rows gated (depth, RGB): ")
+        .nth(1)
+        .and_then(|rest| rest.split("; fires on").next())
+        .unwrap_or_else(|| panic!("no clean gate rates in {log}"));
+    let part = rates
+        .split("; ")
+        .find_map(|p| p.strip_prefix(&format!("{split} ")))
+        .unwrap_or_else(|| panic!("no {split} rates in {rates}"));
+    part.split(", ")
+        .map(|r| r.trim().parse().unwrap_or_else(|_| panic!("{part}")))
+        .collect()
+}
+
 #[test]
 fn a_gated_head_stores_its_gate_and_a_second_seed_reads_the_stored_bank() {
     let f = fixture();
@@ -874,18 +891,10 @@ fn a_gated_head_stores_its_gate_and_a_second_seed_reads_the_stored_bank() {
     );
     // The thresholds come from the clean validation rows, so at most the
     // budget of those rows is gated, per sensor.
-    let validation = first
-        .split("clean rows gated (depth, RGB): ")
-        .nth(1)
-        .and_then(|rest| rest.split("validation ").nth(1))
-        .and_then(|rest| rest.split(';').next())
-        .unwrap_or_else(|| panic!("no validation rates in {first}"));
-    for rate in validation.split(", ") {
-        let rate: f64 = rate
-            .trim()
-            .parse()
-            .unwrap_or_else(|_| panic!("{validation}"));
-        assert!((0.0..=0.1).contains(&rate), "{validation}");
+    let validation = clean_rows_gated(&first, "validation");
+    assert_eq!(validation.len(), 2, "{first}");
+    for rate in validation {
+        assert!((0.0..=0.1).contains(&rate), "{rate} in {first}");
     }
     assert!(first.contains("rgb-dark#0 "), "{first}");
     let second = train("2");

@@ -405,14 +405,15 @@ fn fit_gate(
 ) -> Result<String> {
     let train = &split.train;
     // Calibrated on episodes the health statistics were not fitted on (the
-    // validation split: other towns, other drives), so the budget is a
-    // false-alarm rate on new drives rather than on the rows the Gaussians
-    // were fitted to; only without a validation split on the training rows.
-    let calibration = if split.val.is_empty() {
-        &split.train
-    } else {
-        &split.val
-    };
+    // validation split, never empty: other towns, other drives), so the
+    // budget is a false-alarm rate on new drives rather than on the rows
+    // the Gaussians were fitted to.
+    let calibration = &split.val;
+    if calibration.is_empty() {
+        return Err(Error::Compute(
+            "the health gate sets its thresholds on the clean validation rows, and the validation episodes hold no frame".into(),
+        ));
+    }
     let clean_scores = |rows: &[usize]| {
         let pairs: Vec<(Pick, Pick)> = rows
             .iter()
@@ -477,10 +478,7 @@ fn fit_gate(
     }
     // The clean false-alarm rates (depth, RGB) on both splits.
     let mut clean = Vec::new();
-    for (name, rows) in [("training", train), ("validation", &split.val)] {
-        if rows.is_empty() {
-            continue;
-        }
+    for (name, rows) in [("training", train), ("validation", calibration)] {
         let sc = clean_scores(rows)?;
         let rate = |col: usize, thr: f32| {
             let fired = sc.iter().skip(col).step_by(2).filter(|&&v| v > thr).count();
@@ -493,8 +491,7 @@ fn fit_gate(
         ));
     }
     Ok(format!(
-        "health gate at false-alarm budget {fa} on the {} rows: thresholds depth {:.3}, RGB {:.3} (clean medians {:.3}, {:.3}; blank inputs {:.3}, {:.3}; prior steer {:.4}); clean rows gated (depth, RGB): {}; fires on training rows: {}",
-        if std::ptr::eq(calibration, &split.val) { "validation" } else { "training" },
+        "health gate at false-alarm budget {fa} on the validation rows: thresholds depth {:.3}, RGB {:.3} (clean medians {:.3}, {:.3}; blank inputs {:.3}, {:.3}; prior steer {:.4}); clean rows gated (depth, RGB): {}; fires on training rows: {}",
         fit.depth_threshold,
         fit.rgb_threshold,
         fit.depth_median,
