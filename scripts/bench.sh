@@ -23,9 +23,10 @@ KERNELS=${KERNELS:-fused,candle}
 VENV=${VENV:-.venv-bench}
 # glibc returns freed heap memory to the OS above 128 KiB by default, so every
 # training step page-faults its large tensors in afresh (~10-18% of a candle
-# step). Both frameworks run with the same allocator settings; override with
-# GLIBC_TUNABLES= to measure the default.
-export GLIBC_TUNABLES=${GLIBC_TUNABLES-glibc.malloc.trim_threshold=1073741824:glibc.malloc.mmap_threshold=33554432}
+# step). Both frameworks run with the settings the stage binaries make
+# themselves (runtime::keep_freed_memory: trim above 1 GiB, no fresh mappings);
+# override with GLIBC_TUNABLES= to measure the default.
+export GLIBC_TUNABLES=${GLIBC_TUNABLES-glibc.malloc.trim_threshold=1073741824:glibc.malloc.mmap_max=0}
 PY=$VENV/bin/python
 
 if ! "$PY" -c 'import torch, safetensors, numpy' 2>/dev/null; then

@@ -25,12 +25,12 @@ pub fn pin_thread_count() {
 /// Heap blocks freed below this size stay in the process (glibc's default
 /// returns anything above 128 KiB to the OS at once).
 pub const TRIM_THRESHOLD_BYTES: i32 = 1 << 30;
-/// Allocations from this size on get their own mapping (glibc's default
-/// threshold is 128 KiB, raised dynamically up to 32 MiB).
-pub const MMAP_THRESHOLD_BYTES: i32 = 32 << 20;
 
 /// Keeps freed activation buffers inside the process, unless the user set
-/// `GLIBC_TUNABLES` (which then wins).
+/// `GLIBC_TUNABLES` (which then wins): the heap is trimmed only above
+/// [`TRIM_THRESHOLD_BYTES`], and no allocation gets a mapping of its own
+/// (`M_MMAP_MAX = 0`; a thread arena still maps what its 64 MiB heaps
+/// cannot hold).
 ///
 /// Why: a training step frees and re-allocates the same multi-MiB tensors;
 /// with glibc's defaults each step returns them to the OS and page-faults
@@ -38,7 +38,13 @@ pub const MMAP_THRESHOLD_BYTES: i32 = 32 << 20;
 /// core's TLB. Measured: a quick seg-train epoch 124-129 -> 170-171
 /// samples/s (2 threads, peak RSS 172 -> 177 MB); the bench's seg and depth
 /// steps at batch 32, 2 threads, 145-153 -> 173-213 and 2,664-2,853 ->
-/// 3,969-4,074 samples/s.
+/// 3,969-4,074 samples/s. A raised mmap threshold alone stops at glibc's
+/// 32 MiB ceiling, and the seg decoder's batch-64 logits (`[64, 8, 128,
+/// 128]` f32) are exactly 32 MiB, so every bank batch mapped and faulted
+/// them afresh: with no mappings, evaluate's ClearNoon bank on the paper
+/// profile (21,000 seg passes, 2 threads) went from 54.0 to 46.7 s wall,
+/// system time 13.6 -> 0.9 s, peak RSS 762 -> 701 MB (docs/performance.md,
+/// "Allocator: no fresh mappings").
 #[allow(unsafe_code)] // glibc's mallopt has no safe wrapper
 pub fn keep_freed_memory() {
     if std::env::var_os("GLIBC_TUNABLES").is_some() {
@@ -49,7 +55,7 @@ pub fn keep_freed_memory() {
     // in `main`, before any other thread can be allocating.
     unsafe {
         libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD_BYTES);
-        libc::mallopt(libc::M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES);
+        libc::mallopt(libc::M_MMAP_MAX, 0);
     }
 }
 
