@@ -42,8 +42,8 @@ pub const TRIM_THRESHOLD_BYTES: i32 = 1 << 30;
 /// 32 MiB ceiling, and the seg decoder's batch-64 logits (`[64, 8, 128,
 /// 128]` f32) are exactly 32 MiB, so every bank batch mapped and faulted
 /// them afresh: with no mappings, evaluate's ClearNoon bank on the paper
-/// profile (21,000 seg passes, 2 threads) went from 54.0 to 46.7 s wall,
-/// system time 13.6 -> 0.9 s, peak RSS 762 -> 701 MB (docs/performance.md,
+/// profile (21,000 seg passes, 2 threads) went from 54.0 to 45.8 s wall,
+/// system time 13.6 -> 1.0 s, peak RSS 762 -> 733 MB (docs/performance.md,
 /// "Allocator: no fresh mappings").
 #[allow(unsafe_code)] // glibc's mallopt has no safe wrapper
 pub fn keep_freed_memory() {

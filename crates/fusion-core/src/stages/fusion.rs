@@ -390,6 +390,18 @@ fn gate_scores(head: &FusionHead, bank: &SensorBank, pairs: &[(Pick, Pick)]) -> 
     Ok(out)
 }
 
+/// The fraction of the rows of gate scores `scores` (`[rows, 2]`,
+/// row-major) whose column `col` exceeds `threshold`.
+fn share_above(scores: &[f32], col: usize, threshold: f32) -> f64 {
+    let fired = scores
+        .iter()
+        .skip(col)
+        .step_by(2)
+        .filter(|&&v| v > threshold)
+        .count();
+    fired as f64 / (scores.len() / 2).max(1) as f64
+}
+
 /// Fits the health gate of a health head on the clean rows of the
 /// validation episodes at false-alarm budget `fa` (docs/models.md, "The
 /// health gate") and sets it in `varmap`; returns a log line with the
@@ -470,24 +482,15 @@ fn fit_gate(
         } else {
             fit.depth_threshold
         };
-        let fired = sc.iter().skip(col).step_by(2).filter(|&&v| v > thr).count();
-        rates.push(format!(
-            "{name} {:.2}",
-            fired as f64 / train.len().max(1) as f64
-        ));
+        rates.push(format!("{name} {:.2}", share_above(&sc, col, thr)));
     }
     // The clean false-alarm rates (depth, RGB) on both splits.
     let mut clean = Vec::new();
-    for (name, rows) in [("training", train), ("validation", calibration)] {
-        let sc = clean_scores(rows)?;
-        let rate = |col: usize, thr: f32| {
-            let fired = sc.iter().skip(col).step_by(2).filter(|&&v| v > thr).count();
-            fired as f64 / rows.len() as f64
-        };
+    for (name, sc) in [("training", &clean_scores(train)?), ("validation", &s)] {
         clean.push(format!(
             "{name} {:.4}, {:.4}",
-            rate(0, fit.depth_threshold),
-            rate(1, fit.rgb_threshold)
+            share_above(sc, 0, fit.depth_threshold),
+            share_above(sc, 1, fit.rgb_threshold)
         ));
     }
     Ok(format!(
