@@ -484,9 +484,11 @@ fn fit_gate(
         };
         rates.push(format!("{name} {:.2}", share_above(&sc, col, thr)));
     }
-    // The clean false-alarm rates (depth, RGB) on both splits.
+    // The clean false-alarm rates (depth, RGB) on both splits, each scored
+    // from its own rows (so the log checks the fit rather than restating it).
     let mut clean = Vec::new();
-    for (name, sc) in [("training", &clean_scores(train)?), ("validation", &s)] {
+    for (name, rows) in [("training", train), ("validation", &split.val)] {
+        let sc = &clean_scores(rows)?;
         clean.push(format!(
             "{name} {:.4}, {:.4}",
             share_above(sc, 0, fit.depth_threshold),
