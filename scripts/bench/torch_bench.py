@@ -127,7 +127,10 @@ def run(args, threads):
         return steer
 
     latency = batch1("fusion-infer", FusionHead(), fusion_step) if "fusion-infer" in args.stages else None
-    health_latency = (batch1("health-infer", HealthHead(), health_step)
+    health_head = HealthHead()
+    # As crates/fusion-core/src/bench/workloads.rs (BENCH_FUSED_WEIGHT): both paths run.
+    health_head.health.gate.fused_weight.fill_(0.75)
+    health_latency = (batch1("health-infer", health_head, health_step)
                       if "health-infer" in args.stages else None)
     return dict(framework="torch", version=f"torch {torch.__version__}", threads=threads,
                 reported_threads=torch.get_num_threads(), cells=cells, latency=latency,

@@ -210,6 +210,8 @@ class Gate(nn.Module):
         self.rgb = GateSide(embedding_dim, RGB_PROBES, "blank_embedding")
         self.register_buffer("prior_steer", torch.zeros(1))
         self.fallback = Control(depth_dim, 10)  # the depth net's control layers
+        # The path blend's weight of the fused path (1: the fused path alone).
+        self.register_buffer("fused_weight", torch.ones(1))
 
 
 class Health(nn.Module):
@@ -271,15 +273,30 @@ class HealthHead(nn.Module):
         eg = torch.where(replace_e, g.rgb.blank_embedding, e)
         qg = torch.cat([torch.where(replace_e, g.rgb.blank_probes, q[:, :RGB_PROBES]),
                         torch.where(gd, g.depth.blank_probes, q[:, RGB_PROBES:])], 1)
-        h = self.health.standardised(dg, eg, qg).clamp(-10, 10)
-        f = torch.cat([self.standardise.depth(dg), self.standardise.embedding(eg)], 1)
-        c = self.conditional(torch.cat([f, h], 1))
-        x = torch.cat([f, c], 1)
-        steer = self.control(x)
-        log_b = self.certainty(torch.cat([x, h], 1)).clamp(-15, 3)
+        steer, log_b = self.path(dg, eg, qg)
+        w = g.fused_weight
+        if w.item() != 1.0:
+            # The path blend: the same frame with its depth blanked (the RGB
+            # path); a frame with a sensor replaced keeps its steer.
+            b = d.shape[0]
+            d_rgb = g.depth.blank_features.expand(b, -1)
+            q_rgb = torch.cat([qg[:, :RGB_PROBES], g.depth.blank_probes.expand(b, -1)], 1)
+            steer_rgb, log_b_rgb = self.path(d_rgb, eg, q_rgb)
+            kept = gd | replace_e
+            steer = torch.where(kept, steer, w * steer + (1 - w) * steer_rgb)
+            log_b = torch.where(kept, log_b, (w * log_b.exp() + (1 - w) * log_b_rgb.exp()).log())
         steer = torch.where(replace_e, g.fallback(d), steer)
         steer = torch.where(untrusted, g.prior_steer, steer)
         return steer, log_b
+
+
+    def path(self, d, e, q):
+        """Steer and log-scale of the head on (gated) inputs d, e, q."""
+        h = self.health.standardised(d, e, q).clamp(-10, 10)
+        f = torch.cat([self.standardise.depth(d), self.standardise.embedding(e)], 1)
+        c = self.conditional(torch.cat([f, h], 1))
+        x = torch.cat([f, c], 1)
+        return self.control(x), self.certainty(torch.cat([x, h], 1)).clamp(-15, 3)
 
 
 def mean_entropy(logits):

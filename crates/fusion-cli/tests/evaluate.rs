@@ -279,6 +279,38 @@ fn a_gated_heads_ablation_cells_say_what_its_gate_did() {
     assert_eq!(cells, sets * 3);
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("## Health gate on the test sets"), "{md}");
+    // configs/ci's gated head blends its paths: a file without the blend's
+    // weight is refused, naming the file and the tensor.
+    let head = t
+        .runs()
+        .join("fusion-health-gate/seed-1/fusion.safetensors");
+    let bytes = std::fs::read(&head).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+    let kept: Vec<(String, safetensors::tensor::TensorView<'_>)> = st
+        .tensors()
+        .into_iter()
+        .filter(|(n, _)| n != "health.gate.fused_weight")
+        .collect();
+    assert_eq!(
+        kept.len() + 1,
+        st.len(),
+        "the ci gated head has a path blend"
+    );
+    let cut = t.runs().join("no-blend.safetensors");
+    safetensors::serialize_to_file(kept, meta.metadata().clone(), &cut).unwrap();
+    let cfg = t.config("eval.toml", |s| {
+        eval_with_models(&s, &["conditional", "multiplier", "health, gated"], 30)
+            .replace("enabled = true", "enabled = false")
+            .replace("/eval\"", "/eval-no-blend\"")
+            .replace(head.to_str().unwrap(), cut.to_str().unwrap())
+    });
+    let err = one_line_error(&evaluate(&cfg));
+    assert!(
+        err.contains("no-blend.safetensors") && err.contains("health.gate.fused_weight"),
+        "{err}"
+    );
+    assert!(!t.runs().join("eval-no-blend").exists());
 }
 
 #[test]

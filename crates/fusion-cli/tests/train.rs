@@ -964,6 +964,70 @@ fn a_gated_head_stores_its_gate_and_a_second_seed_reads_the_stored_bank() {
     }
 }
 
+#[test]
+fn the_path_blend_is_fitted_after_training_and_changes_no_trained_weight() {
+    let f = fixture();
+    let dir = tempfile::tempdir_in(&f.root).unwrap();
+    let cache = dir.path().join("cache");
+    let train = |name: &str, head: &str| {
+        let run = dir.path().join(name);
+        let toml = gated_toml(f, &run, "health-conditional", head);
+        let cfg = write(&dir.path().join(format!("{name}.toml")), &toml);
+        let out = std::process::Command::new(FUSION)
+            .args(["--config", &cfg])
+            .env("FUSION_CACHE_DIR", &cache)
+            .output()
+            .unwrap();
+        ok(&out);
+        (run, String::from_utf8_lossy(&out.stdout).into_owned())
+    };
+    let (plain, plain_log) = train("plain", "gate_false_alarm = 0.1");
+    assert!(!plain_log.contains("path blend"), "{plain_log}");
+    let (blended, log) = train(
+        "blended",
+        "gate_false_alarm = 0.1\npath_blend = \"validation\"",
+    );
+    let w: f32 = log
+        .split("path blend on the validation rows: fused weight ")
+        .nth(1)
+        .and_then(|rest| rest.split(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no path blend line in {log}"));
+    let file = blended.join("fusion.safetensors");
+    let stored = tensor_values(&file, "health.gate.fused_weight");
+    assert_eq!(stored.len(), 1);
+    // A point of the grid (steps of 0.05), as logged and in metrics.json.
+    let steps = stored[0] * 20.0;
+    assert!((steps - steps.round()).abs() < 1e-4, "{stored:?}");
+    assert!((stored[0] - w).abs() < 0.005, "{stored:?} vs {w}");
+    let m = json(&blended.join("metrics.json"));
+    assert_eq!(
+        m["path_blend_fused_weight"].as_f64(),
+        Some(f64::from(stored[0]))
+    );
+    // Fitted after training: every other tensor is the plain head's.
+    let names = tensor_list(&file);
+    let plain_file = plain.join("fusion.safetensors");
+    let mut others = tensor_list(&plain_file);
+    others.push("health.gate.fused_weight [1]".into());
+    others.sort();
+    let mut sorted = names.clone();
+    sorted.sort();
+    assert_eq!(sorted, others);
+    for entry in &names {
+        // "name [dims]"
+        let name = entry.split(' ').next().unwrap();
+        if name == "health.gate.fused_weight" {
+            continue;
+        }
+        assert_eq!(
+            tensor_values(&file, name),
+            tensor_values(&plain_file, name),
+            "{name}"
+        );
+    }
+}
+
 /// Regression: a head without health signals that builds the shared bank
 /// first used to store the seg entropy of an untrained decoder, and a
 /// health head reading that bank trained on noise (and on different noise

@@ -646,11 +646,120 @@ fn the_health_gate_feeds_a_gated_sensor_exactly_its_blank_input() {
     assert!(h2.set_gate(&vm2, &gate).is_err());
 }
 
+#[test]
+fn the_path_blend_mixes_the_fused_and_rgb_paths_of_frames_the_gate_passes() {
+    use fusion_core::models::health::{fit, GateFit, RGB_PROBES};
+    let b = 24;
+    let w = RGB_PROBES + 2;
+    let mut rng = Rng::new(13);
+    let d = randn(&mut rng, &[b, 5], 1.0);
+    let e = randn(&mut rng, &[b, 64], 1.0);
+    let (qv, q) = health_probes(&mut rng, b);
+    let cfg = FusionConfig {
+        mode: FusionMode::HealthConditional,
+        certainty: true,
+        cond_size: 2,
+        gate_false_alarm: Some(0.1),
+        path_blend: Some(fusion::PathBlend::Validation),
+        ..Default::default()
+    };
+    let (vm, head) = build(6, |vb| FusionHead::new(&cfg, vb));
+    assert!(head.has_path_blend());
+    let rows: Vec<usize> = (0..b).collect();
+    let (rgb_q, depth_q) = split_probes(&qv);
+    let f = fit(&flat(&e), 64, &flat(&d), 5, &rgb_q, &depth_q, &rows).unwrap();
+    head.set_health_fit(&vm, &f).unwrap();
+    let scores = flat(&head.gate_scores(&d, &e, &q).unwrap());
+    let sorted = |c: usize| {
+        let mut v: Vec<f32> = scores.iter().skip(c).step_by(2).copied().collect();
+        v.sort_by(f32::total_cmp);
+        v
+    };
+    let blank_d = vec![0.5f32; 5];
+    let blank_dq = vec![1.0f32, 0.0];
+    let gate = GateFit {
+        // A quarter of each sensor's rows gated.
+        depth_threshold: sorted(0)[3 * b / 4],
+        rgb_threshold: sorted(1)[3 * b / 4],
+        depth_median: sorted(0)[0],
+        rgb_median: sorted(1)[0],
+        depth_blank_score: f32::MAX,
+        rgb_blank_score: f32::MAX,
+        prior_steer: 0.25,
+        blank_depth: blank_d.clone(),
+        blank_depth_probes: blank_dq.clone(),
+        blank_embedding: vec![0.1; 64],
+        blank_rgb_probes: blank_rgb_probes(),
+    };
+    head.set_gate(&vm, &gate).unwrap();
+    // Fused weight 1 (as trained, before the fit): the fused path alone.
+    let fused = head.forward_with_probes(&d, &e, Some(&q)).unwrap();
+    // The RGB path by hand: the ungated twin on each frame with its depth
+    // features and depth probes replaced by the gate's blank input.
+    let dr = Tensor::from_slice(&blank_d.repeat(b), (b, 5), &Device::Cpu).unwrap();
+    let qr: Vec<f32> = qv
+        .chunks(w)
+        .flat_map(|r| [&r[..RGB_PROBES], &blank_dq[..]].concat())
+        .collect();
+    let qr = Tensor::from_slice(&qr, (b, w), &Device::Cpu).unwrap();
+    let rgb_path = ungated(&cfg, &vm)
+        .forward_with_probes(&dr, &e, Some(&qr))
+        .unwrap();
+    let wf = 0.3f32;
+    head.set_fused_weight(&vm, wf).unwrap();
+    let out = head.forward_with_probes(&d, &e, Some(&q)).unwrap();
+    let margins = flat(out.gate.as_ref().unwrap());
+    let replaced = rgb_replaced(&margins, &gate);
+    let (sf, sr, s) = (flat(&fused.steer), flat(&rgb_path.steer), flat(&out.steer));
+    let ls = |o: &fusion::FusionOutput| flat(o.log_scale.as_ref().unwrap());
+    let (lf, lr, l) = (ls(&fused), ls(&rgb_path), ls(&out));
+    let mut cases = [0usize; 2];
+    for i in 0..b {
+        if margins[2 * i] > 0.0 || replaced[i] {
+            // A sensor replaced: the fused path's output, to the bit.
+            assert_eq!(s[i].to_bits(), sf[i].to_bits(), "row {i}: steer");
+            assert_eq!(l[i].to_bits(), lf[i].to_bits(), "row {i}: log-scale");
+            cases[0] += 1;
+        } else {
+            let want = wf * sf[i] + (1.0 - wf) * sr[i];
+            assert!(
+                (s[i] - want).abs() <= 1e-6 * (1.0 + want.abs()),
+                "row {i}: {} vs {want}",
+                s[i]
+            );
+            let scale = wf * lf[i].exp() + (1.0 - wf) * lr[i].exp();
+            assert!((l[i].exp() - scale).abs() <= 1e-5 * scale, "row {i}: scale");
+            assert!((sf[i] - sr[i]).abs() > 1e-4, "row {i}: the two paths agree");
+            cases[1] += 1;
+        }
+    }
+    assert!(cases[0] > 0 && cases[1] > 0, "{cases:?}");
+    // The fused step trains the fused path: it refuses a fitted blend.
+    let target = vec![0f32; b];
+    assert!(head.fused_step(&d, &e, Some(&q), &target, false).is_err());
+    head.set_fused_weight(&vm, 1.0).unwrap();
+    assert!(head
+        .fused_step(&d, &e, Some(&q), &target, false)
+        .unwrap()
+        .is_some());
+    assert!(head.set_fused_weight(&vm, 1.5).is_err());
+    assert!(!fusion::is_trained("health.gate.fused_weight"));
+    // Without path_blend a gated head has no weight to set.
+    let plain = FusionConfig {
+        path_blend: None,
+        ..cfg
+    };
+    let (vm2, h2) = build(6, |vb| FusionHead::new(&plain, vb));
+    assert!(!h2.has_path_blend());
+    assert!(h2.set_fused_weight(&vm2, 0.5).is_err());
+}
+
 /// A head with `head`'s weights (from `vm`) and no gate.
 fn ungated(cfg: &FusionConfig, vm: &VarMap) -> FusionHead {
     let plain = FusionConfig {
         gate_false_alarm: None,
         gate_fallback: None,
+        path_blend: None,
         ..cfg.clone()
     };
     let tensors: std::collections::HashMap<String, Tensor> = vm

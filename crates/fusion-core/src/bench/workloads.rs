@@ -182,9 +182,15 @@ pub fn health_config() -> FusionConfig {
         cond_size: 16,
         certainty: true,
         gate_false_alarm: Some(0.005),
+        path_blend: Some(crate::models::fusion::PathBlend::Validation),
         ..Default::default()
     }
 }
+
+/// The path blend's fused weight of the benchmarked health head: any weight
+/// below 1 runs both paths (fusion-train fits it; the cost is the same for
+/// every such value). The PyTorch twin sets the same.
+pub const BENCH_FUSED_WEIGHT: f32 = 0.75;
 
 impl HealthModels {
     /// Seeded random weights; the health constants keep their neutral
@@ -193,6 +199,7 @@ impl HealthModels {
         let (vm_s, seg) = build(seed, |vb| SegNet::new(&seg_config(kernels), vb))?;
         let (vm_d, depth) = build(seed + 1, |vb| DepthNet::new(&depth_config(kernels), vb))?;
         let (vm_h, head) = build(seed + 2, |vb| FusionHead::new(&health_config(), vb))?;
+        head.set_fused_weight(&vm_h, BENCH_FUSED_WEIGHT)?;
         Ok(Self {
             seg: seg.detached(),
             depth: depth.detached(),

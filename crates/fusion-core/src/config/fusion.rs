@@ -135,6 +135,14 @@ impl FusionTrainConfig {
                 ));
             }
         }
+        if cfg.head.path_blend.is_some() && cfg.head.gate_false_alarm.is_none() {
+            return Err(Error::field(
+                path,
+                None,
+                "head.path_blend",
+                "blends the paths of frames the health gate passes: set head.gate_false_alarm too",
+            ));
+        }
         if cfg.head.gate_fallback.is_some() && cfg.head.gate_false_alarm.is_none() {
             return Err(Error::field(
                 path,

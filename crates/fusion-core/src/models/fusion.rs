@@ -124,6 +124,22 @@ pub struct FusionConfig {
     /// gated (and whose depth is not); absent: [`GateFallback::DepthNet`].
     #[serde(skip_serializing_if = "Option::is_none")]
     pub gate_fallback: Option<GateFallback>,
+    /// `health-conditional` with a gate: how a frame that the gate passes
+    /// steers; absent: by the fused path alone.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub path_blend: Option<PathBlend>,
+}
+
+/// How a gated health head steers a frame whose sensors its gate passes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PathBlend {
+    /// `w * fused + (1 - w) * RGB path` (the head on the same frame with its
+    /// depth input blanked), with `w` the weight of a grid that scores best on
+    /// the validation episodes under the training mixture of failures,
+    /// chosen by fusion-train after training (docs/models.md, "The path
+    /// blend").
+    Validation,
 }
 
 /// What steers a frame whose RGB sensor the health gate flags.
@@ -164,6 +180,7 @@ impl Default for FusionConfig {
             certainty: false,
             gate_false_alarm: None,
             gate_fallback: None,
+            path_blend: None,
         }
     }
 }
@@ -283,7 +300,13 @@ struct GateConsts {
     blank_rgb_probes: Tensor,
     /// The depth net's control layers (`GateFallback::DepthNet`).
     fallback: Option<Control>,
+    /// `[1]`: the fused path's weight `w` of [`PathBlend`] (1 until fitted:
+    /// training sees the fused path alone).
+    fused_weight: Option<Tensor>,
 }
+
+/// Name, under `health.gate.`, of the path blend's fused weight.
+pub const FUSED_WEIGHT_TENSOR: &str = "fused_weight";
 
 /// Tensors of the depth-net fallback under `health.gate.`, in the depth
 /// net's file order (`control.fc1.weight` there is `fallback.fc1.weight` here).
@@ -299,8 +322,13 @@ impl GateConsts {
         depth_dim: usize,
         embedding_dim: usize,
         fallback_hidden: Option<usize>,
+        blend: bool,
         vb: VarBuilder,
     ) -> Result<Self> {
+        let fused_weight = match blend {
+            true => Some(constant(&vb, 1, FUSED_WEIGHT_TENSOR, Init::Const(1.0))?),
+            false => None,
+        };
         let fallback = match fallback_hidden {
             Some(h) => {
                 // Constants copied from the depth net, never initialised or trained.
@@ -338,6 +366,7 @@ impl GateConsts {
             blank_embedding: constant(&r, embedding_dim, "blank_embedding", Init::Const(0.0))?,
             blank_rgb_probes: constant(&r, health::RGB_PROBES, "blank_probes", Init::Const(0.0))?,
             fallback,
+            fused_weight,
         })
     }
 }
@@ -400,6 +429,7 @@ impl HealthConsts {
                 depth_dim,
                 embedding_dim,
                 fallback_hidden,
+                cfg.path_blend.is_some(),
                 vb.pp("gate"),
             )?),
             None => None,
@@ -530,6 +560,7 @@ impl HealthConsts {
             probes: q,
             margin,
             rgb_replaced: replace_e,
+            depth_replaced: failed_d,
             untrusted,
             prior: g.prior_steer.clone(),
         })
@@ -547,6 +578,8 @@ struct Gated {
     margin: Tensor,
     /// u8 `[B, 1]`: the frame's RGB was replaced (the depth-net fallback steers it).
     rgb_replaced: Tensor,
+    /// u8 `[B, 1]`: the frame's depth was replaced by the blank input.
+    depth_replaced: Tensor,
     /// u8 `[B, 1]`: both sensors gated and the less anomalous one scoring at
     /// least its blank input's score: no sensor is trusted, the frame steers
     /// the prior (the clean training rows' mean steer).
@@ -991,6 +1024,10 @@ impl FusionHead {
         with_grads: bool,
     ) -> Result<Option<FusedStep>> {
         use crate::ops::fusion_step::{step, Dense, StepInputs, StepWeights};
+        if self.blend_weight()?.is_some() {
+            // Training fits the fused path; the blend is set after it.
+            bail!("fusion head: the fused step trains the fused path alone, but this head's path blend is fitted")
+        }
         let (fc1, fc2, activation) = match &self.head {
             Head::Conditional {
                 fc1,
@@ -1161,18 +1198,66 @@ impl FusionHead {
         embedding: &Tensor,
         probes: Option<&Tensor>,
     ) -> Result<FusionOutput> {
-        let (mut out, control_input) = self.forward_inner(depth, embedding, probes)?;
+        let (mut out, control_input, rgb_path) = self.forward_inner(depth, embedding, probes)?;
         if let Some(cert) = &self.certainty {
-            let x = match &out.health {
-                Some(h) => {
-                    Tensor::cat(&[&control_input, &h.clamp(-health::CLIP, health::CLIP)?], 1)?
-                }
-                None => control_input,
+            let log_scale = |x: &Tensor, h: Option<&Tensor>| -> Result<Tensor> {
+                let x = match h {
+                    Some(h) => Tensor::cat(&[x, &h.clamp(-health::CLIP, health::CLIP)?], 1)?,
+                    None => x.clone(),
+                };
+                let (lo, hi) = LOG_SCALE_RANGE;
+                cert.forward(&x.detach())?.clamp(lo, hi)
             };
-            let (lo, hi) = LOG_SCALE_RANGE;
-            out.log_scale = Some(cert.forward(&x.detach())?.clamp(lo, hi)?);
+            let mut ls = log_scale(&control_input, out.health.as_ref())?;
+            if let Some(p) = &rgb_path {
+                // The blend's scale is the paths' scales blended alike (the
+                // scale of w X + (1 - w) Y for perfectly dependent errors):
+                // never below the smaller one's, never above the larger.
+                let ls_rgb = log_scale(&p.control_input, Some(&p.health))?;
+                ls = p.blend_log_scale(&ls, &ls_rgb)?;
+            }
+            out.log_scale = Some(ls);
         }
         Ok(out)
+    }
+
+    /// The fused weight `w` of the path blend, when the head has one and it
+    /// is fitted below 1 (before fitting, and for a head without a blend,
+    /// the fused path steers alone).
+    fn blend_weight(&self) -> Result<Option<&Tensor>> {
+        let Head::HealthConditional { consts, .. } = &self.head else {
+            return Ok(None);
+        };
+        match consts.gate.as_ref().and_then(|g| g.fused_weight.as_ref()) {
+            Some(w) if w.to_vec1::<f32>()?[0] != 1.0 => Ok(Some(w)),
+            _ => Ok(None),
+        }
+    }
+
+    /// Whether the head blends its fused and RGB paths (`path_blend`).
+    pub fn has_path_blend(&self) -> bool {
+        matches!(&self.head, Head::HealthConditional { consts, .. }
+            if consts.gate.as_ref().is_some_and(|g| g.fused_weight.is_some()))
+    }
+
+    /// Sets the path blend's fused weight `w` (in [0, 1]) in `varmap` (the
+    /// head's own).
+    pub fn set_fused_weight(&self, varmap: &VarMap, w: f32) -> Result<()> {
+        if !self.has_path_blend() {
+            bail!("fusion head: only a gated health head with path_blend has a fused weight")
+        }
+        if !(0.0..=1.0).contains(&w) {
+            bail!("fusion head: fused weight {w} is not in [0, 1]")
+        }
+        let key = format!("{HEALTH_PREFIX}.gate.{FUSED_WEIGHT_TENSOR}");
+        let data = varmap
+            .data()
+            .lock()
+            .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+        let Some(var) = data.get(&key) else {
+            bail!("fusion head: {key} is not in this head's VarMap")
+        };
+        var.set(&Tensor::from_slice(&[w], 1, var.device())?)
     }
 
     fn forward_inner(
@@ -1180,7 +1265,7 @@ impl FusionHead {
         depth: &Tensor,
         embedding: &Tensor,
         probes: Option<&Tensor>,
-    ) -> Result<(FusionOutput, Tensor)> {
+    ) -> Result<(FusionOutput, Tensor, Option<RgbPath>)> {
         let (b, nd) = depth.dims2()?;
         let (be, ne) = embedding.dims2()?;
         if nd != self.depth_dim || ne != self.embedding_dim || b != be {
@@ -1278,6 +1363,19 @@ impl FusionHead {
             }
         };
         let mut steer = self.control.forward(&x)?; // -> [B, 1]
+        let mut rgb_path = None;
+        if let (Some(w), Some(q), Some(x)) = (self.blend_weight()?, probes, gated) {
+            // The path blend: the same head on the same (gated) frame with
+            // its depth input blanked, as blank-depth training showed it, and
+            // the two steers mixed by the fitted weight. Only a frame with
+            // neither sensor replaced blends: one whose depth is gated is on
+            // its RGB path already (and a blend of two equal values could
+            // move its last bit), one whose RGB is gated steers without it.
+            let kept = x.depth_replaced.maximum(&x.rgb_replaced)?;
+            let p = self.rgb_path(raw_embedding, embedding, q, w, kept)?;
+            steer = p.blend(&steer, &self.control.forward(&p.control_input)?)?;
+            rgb_path = Some(p);
+        }
         if let (Some(fallback), Some(rgb_gated)) = (self.fallback(), rgb_replaced) {
             // A frame whose RGB is replaced steers by the depth net's control
             // on its own depth features, also when its depth is gated too and
@@ -1305,7 +1403,89 @@ impl FusionHead {
             gate,
             prior: prior_rows,
         };
-        Ok((out, x))
+        Ok((out, x, rgb_path))
+    }
+
+    /// The control input and health signals of a health head's RGB path:
+    /// raw embedding `raw_e` (`e` standardised) and probes `q` of the gated
+    /// frame, with its depth features and depth probes replaced by the
+    /// gate's blank input.
+    fn rgb_path(
+        &self,
+        raw_e: &Tensor,
+        e: &Tensor,
+        q: &Tensor,
+        w: &Tensor,
+        kept: Tensor,
+    ) -> Result<RgbPath> {
+        let Head::HealthConditional {
+            fc1,
+            fc2,
+            activation,
+            consts,
+        } = &self.head
+        else {
+            bail!("fusion head: only a health-conditional head has an RGB path")
+        };
+        let Some(g) = &consts.gate else {
+            bail!("fusion head: the RGB path replaces depth by the gate's blank input")
+        };
+        let b = raw_e.dim(0)?;
+        let rows = |row: &Tensor, n: usize| row.unsqueeze(0)?.broadcast_as((b, n))?.contiguous();
+        let d = rows(&g.blank_depth, self.depth_dim)?; // [B, 5]
+        let np = health::RGB_PROBES;
+        let q = Tensor::cat(
+            &[
+                &q.narrow(1, 0, np)?,
+                &rows(&g.blank_depth_probes, health::DEPTH_PROBES)?,
+            ],
+            1,
+        )?; // [B, 99]
+        let h = consts.signals(&d, raw_e, &q)?; // [B, 7]
+        let ds = match &self.standardise {
+            Some((sd, _)) => sd.forward(&d)?,
+            None => d,
+        };
+        let f = Tensor::cat(&[&ds, e], 1)?; // [B, 69]
+        let fh = Tensor::cat(&[&f, &h.clamp(-health::CLIP, health::CLIP)?], 1)?; // [B, 76]
+        let c = conditional_vector(fc1, fc2, *activation, &fh)?; // [B, S]
+        Ok(RgbPath {
+            control_input: Tensor::cat(&[&f, &c], 1)?,
+            health: h,
+            weight: w.clone(),
+            kept,
+        })
+    }
+}
+
+/// A health head's RGB path in the path blend ([`FusionHead::rgb_path`]).
+struct RgbPath {
+    /// `[B, 69 + S]`: the control's input.
+    control_input: Tensor,
+    /// `[B, 7]`: the health signals it saw (unclamped).
+    health: Tensor,
+    /// `[1]`: the fused path's weight `w`.
+    weight: Tensor,
+    /// u8 `[B, 1]`: rows the blend leaves on the fused path's output (a
+    /// sensor replaced by the gate).
+    kept: Tensor,
+}
+
+impl RgbPath {
+    /// `w * fused + (1 - w) * rgb` `[B, 1]`, `fused` itself on the kept rows.
+    fn blend(&self, fused: &Tensor, rgb: &Tensor) -> Result<Tensor> {
+        let w = &self.weight;
+        let mixed = (fused.broadcast_mul(w)? + rgb.broadcast_mul(&w.affine(-1.0, 1.0)?)?)?;
+        self.kept.where_cond(fused, &mixed)
+    }
+
+    /// `log(w * exp(fused) + (1 - w) * exp(rgb))`, as [`Self::blend`].
+    fn blend_log_scale(&self, fused: &Tensor, rgb: &Tensor) -> Result<Tensor> {
+        let w = &self.weight;
+        let mixed = (fused.exp()?.broadcast_mul(w)?
+            + rgb.exp()?.broadcast_mul(&w.affine(-1.0, 1.0)?)?)?
+        .log()?;
+        self.kept.where_cond(fused, &mixed)
     }
 }
 

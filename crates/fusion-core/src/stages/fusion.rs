@@ -224,6 +224,113 @@ impl FusionTask<'_> {
     }
 }
 
+impl FusionTask<'_> {
+    /// `VAL_CONDITIONS`, plus `VAL_CORRUPTED` with corruptions configured.
+    fn val_condition_names(&self) -> Vec<&'static str> {
+        let mut names: Vec<&str> = VAL_CONDITIONS.to_vec();
+        if !self.slots.kinds().is_empty() {
+            names.push(VAL_CORRUPTED);
+        }
+        names
+    }
+
+    /// The bank rows of validation positions `chunk` under condition `c`
+    /// (an index of [`Self::val_condition_names`]).
+    fn val_pairs(&self, c: usize, chunk: &[usize]) -> Vec<(Pick, Pick)> {
+        let nv = self.val.len();
+        let kinds = self.slots.kinds();
+        chunk
+            .iter()
+            .map(|&k| {
+                let i = self.val[k];
+                match c {
+                    0 => (Pick::Sample(i), Pick::Sample(i)),
+                    1 => (Pick::Sample(i), Pick::Blank),
+                    2 => (Pick::Blank, Pick::Sample(i)),
+                    // A fixed other validation sample: deterministic.
+                    3 => (Pick::Sample(i), Pick::Sample(self.val[(k + nv / 2) % nv])),
+                    // Kind k mod kinds, first variant, a mid-range lag.
+                    _ => self
+                        .slots
+                        .picks(kinds[k % kinds.len()], 0, 15, i, self.episode),
+                }
+            })
+            .collect()
+    }
+
+    /// The validation mixture of Huber losses of the head through its
+    /// forward (`forward_with_probes`, as evaluate runs it: the path blend
+    /// included), and each condition's loss.
+    fn forward_val_mixture(&self) -> Result<(f64, Vec<f64>)> {
+        let nv = self.val.len();
+        let positions: Vec<usize> = (0..nv).collect();
+        let mut per_condition = Vec::new();
+        let mut mixed = 0f64;
+        for c in 0..self.val_condition_names().len() {
+            let mut sum = 0f64;
+            for chunk in positions.chunks(VAL_FORWARD_ROWS) {
+                let pairs = self.val_pairs(c, chunk);
+                let targets: Vec<usize> = chunk.iter().map(|&k| self.val[k]).collect();
+                let l = self.loss(&self.val_head, &pairs, &targets)?;
+                sum += f64::from(l.huber.to_scalar::<f32>()?) * chunk.len() as f64;
+            }
+            let loss = sum / nv.max(1) as f64;
+            mixed += self.mix[c] * loss;
+            per_condition.push(loss);
+        }
+        Ok((mixed, per_condition))
+    }
+
+    /// Fits the path blend's fused weight on the validation episodes: of
+    /// the grid `1, 1 - 1/BLEND_STEPS, ..., 0` the weight with the lowest
+    /// validation mixture (the training mixture of failures, so a blend that
+    /// helps clean frames but hurts swapped ones pays for both); ties keep
+    /// the larger weight. Returns the weight and a log line.
+    fn fit_path_blend(&self, varmap: &VarMap) -> Result<(f32, String)> {
+        let mut scored = Vec::with_capacity(BLEND_STEPS + 1);
+        for k in (0..=BLEND_STEPS).rev() {
+            let w = k as f32 / BLEND_STEPS as f32;
+            self.head.set_fused_weight(varmap, w)?;
+            scored.push((w, self.forward_val_mixture()?));
+        }
+        let mut best = &scored[0];
+        for s in &scored[1..] {
+            if s.1 .0 < best.1 .0 {
+                best = s;
+            }
+        }
+        let (w, (loss, per_condition)) = best;
+        self.head.set_fused_weight(varmap, *w)?;
+        let at = |s: &(f32, (f64, Vec<f64>))| {
+            let both = s.1 .1[0];
+            format!("mixture {}, both {}", sig3(s.1 .0 * 1e3), sig3(both * 1e3))
+        };
+        let names = self.val_condition_names();
+        let parts: Vec<String> = names
+            .iter()
+            .zip(per_condition)
+            .map(|(n, l)| format!("{n} {}", sig3(l * 1e3)))
+            .collect();
+        Ok((
+            *w,
+            format!(
+                "path blend on the validation rows: fused weight {w:.2} (huber e-3: fused path alone {}; RGB path alone {}; blend {}: {})",
+                at(&scored[0]),
+                at(&scored[BLEND_STEPS]),
+                sig3(loss * 1e3),
+                parts.join(" ")
+            ),
+        ))
+    }
+}
+
+/// Steps of the path blend's grid of fused weights (docs/models.md, "The
+/// path blend"): 0.05 apart.
+const BLEND_STEPS: usize = 20;
+
+/// Rows per forward of [`FusionTask::forward_val_mixture`].
+const VAL_FORWARD_ROWS: usize = 1024;
+
 impl Task for FusionTask<'_> {
     fn batch_loss(&mut self, batch: &[usize], rng: &mut Rng) -> Result<BatchLoss> {
         let n = self.train.len();
@@ -269,33 +376,13 @@ impl Task for FusionTask<'_> {
         let mut metrics = Map::new();
         let mut mixed = 0f64;
         let mut log = Vec::new();
-        let kinds = self.slots.kinds();
-        let mut names: Vec<&str> = VAL_CONDITIONS.to_vec();
-        if !kinds.is_empty() {
-            names.push(VAL_CORRUPTED);
-        }
+        let names = self.val_condition_names();
         let mut nll_sum = 0f64;
         for (c, name) in names.iter().enumerate() {
             let (mut sum, mut msum, mut mcount) = (0f64, [0f64; 2], 0usize);
             let positions: Vec<usize> = (0..nv).collect();
             for chunk in positions.chunks(self.batch) {
-                let pairs: Vec<(Pick, Pick)> = chunk
-                    .iter()
-                    .map(|&k| {
-                        let i = self.val[k];
-                        match c {
-                            0 => (Pick::Sample(i), Pick::Sample(i)),
-                            1 => (Pick::Sample(i), Pick::Blank),
-                            2 => (Pick::Blank, Pick::Sample(i)),
-                            // A fixed other validation sample: deterministic.
-                            3 => (Pick::Sample(i), Pick::Sample(self.val[(k + nv / 2) % nv])),
-                            // Kind k mod kinds, first variant, a mid-range lag.
-                            _ => self
-                                .slots
-                                .picks(kinds[k % kinds.len()], 0, 15, i, self.episode),
-                        }
-                    })
-                    .collect();
+                let pairs = self.val_pairs(c, chunk);
                 let targets: Vec<usize> = chunk.iter().map(|&k| self.val[k]).collect();
                 let (l, nll, m) = self.val_losses(&pairs, &targets)?;
                 if let Some(nll) = nll {
@@ -822,17 +909,23 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
             val: Map::new(),
         });
     };
-    let out = run.write_output(&outcome.best_path, &varmap, OUTPUT_FILE, &[])?;
-    run.write_summary(
-        &out,
-        &split,
-        (&outcome, &val),
-        &[
-            ("mode", json!(cfg.head.mode)),
-            ("inputs", producers.inputs.clone()),
-            ("feature_extraction_s", json!(extract_s)),
-        ],
-    )?;
+    let mut blend = None;
+    let out = run.write_output_fitted(&outcome.best_path, &varmap, OUTPUT_FILE, &[], || {
+        if head.has_path_blend() {
+            blend = Some(task.fit_path_blend(&varmap)?);
+        }
+        Ok(())
+    })?;
+    let mut extra = vec![
+        ("mode", json!(cfg.head.mode)),
+        ("inputs", producers.inputs.clone()),
+        ("feature_extraction_s", json!(extract_s)),
+    ];
+    if let Some((w, line)) = &blend {
+        opts.reporter.line(format!("{STAGE:<6} {line}"));
+        extra.push(("path_blend_fused_weight", json!(w)));
+    }
+    run.write_summary(&out, &split, (&outcome, &val), &extra)?;
     opts.reporter.line(format!(
         "{STAGE:<6} best epoch {}: val {} (mean-steer baseline {:.2}e-3)",
         outcome.history.best_epoch,

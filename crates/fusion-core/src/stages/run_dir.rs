@@ -322,7 +322,22 @@ impl RunDir {
         file_name: &str,
         extra: &[(&str, String)],
     ) -> Result<PathBuf> {
+        self.write_output_fitted(best, varmap, file_name, extra, || Ok(()))
+    }
+
+    /// [`Self::write_output`], calling `fit` between loading the best
+    /// checkpoint into `varmap` and writing it: for constants fitted on the
+    /// best weights (a fusion head's path blend).
+    pub fn write_output_fitted(
+        &self,
+        best: &Path,
+        varmap: &VarMap,
+        file_name: &str,
+        extra: &[(&str, String)],
+        fit: impl FnOnce() -> Result<()>,
+    ) -> Result<PathBuf> {
         load_weights_strict(best, varmap)?;
+        fit()?;
         let mut md = self.metadata.clone();
         for (k, v) in extra {
             md.insert((*k).to_string(), v.clone());
