@@ -221,6 +221,19 @@ pub struct FusedStep {
     pub grads: Vec<(Tensor, Tensor)>,
 }
 
+/// The constant part of a fused step ([`FusionHead::fused_inputs`]): what
+/// the trained layers of a `conditional` or `health-conditional` head see.
+#[derive(Debug, Clone)]
+pub struct FusedInputs {
+    rows: usize,
+    /// `[B, 69]`: standardised `concat(d, e)` after the gate.
+    features: Vec<f32>,
+    /// `[B, 7]`: the clamped health signals (health head).
+    health: Option<Vec<f32>>,
+    /// Rows the head does not steer (the depth net's, the prior's) and their steer.
+    fallback: Option<(Vec<u8>, Vec<f32>)>,
+}
+
 /// Bounds of the predicted `log b` (keeps `exp` finite early in training).
 pub const LOG_SCALE_RANGE: (f64, f64) = (-15.0, 3.0);
 
@@ -1015,6 +1028,7 @@ impl FusionHead {
     /// The same function and gradients as [`Self::forward_with_probes`] and
     /// `backward` (to float rounding); `None` for the other modes. With
     /// `with_grads = false` the losses alone (validation; `grads` empty).
+    /// [`Self::fused_inputs`] then [`Self::fused_step_on`].
     pub fn fused_step(
         &self,
         depth: &Tensor,
@@ -1023,35 +1037,47 @@ impl FusionHead {
         target: &[f32],
         with_grads: bool,
     ) -> Result<Option<FusedStep>> {
-        use crate::ops::fusion_step::{step, Dense, StepInputs, StepWeights};
+        match self.fused_inputs(depth, embedding, probes)? {
+            Some(inputs) => Ok(Some(self.fused_step_on(&inputs, target, with_grads)?)),
+            None => Ok(None),
+        }
+    }
+
+    /// Whether the head's mode has a fused step (`conditional`,
+    /// `health-conditional`).
+    pub fn has_fused_step(&self) -> bool {
+        matches!(
+            self.head,
+            Head::Conditional { .. } | Head::HealthConditional { .. }
+        )
+    }
+
+    /// The part of [`Self::fused_step`] that no trained variable reads (the
+    /// gate, the standardisation, the health signals, the fallback rows), as
+    /// plain rows: computed once, a batch can be stepped on many times (the
+    /// validation batches of every epoch; `None` for the other modes).
+    pub fn fused_inputs(
+        &self,
+        depth: &Tensor,
+        embedding: &Tensor,
+        probes: Option<&Tensor>,
+    ) -> Result<Option<FusedInputs>> {
         if self.blend_weight()?.is_some() {
             // Training fits the fused path; the blend is set after it.
             bail!("fusion head: the fused step trains the fused path alone, but this head's path blend is fitted")
         }
-        let (fc1, fc2, activation) = match &self.head {
-            Head::Conditional {
-                fc1,
-                fc2,
-                activation,
-            }
-            | Head::HealthConditional {
-                fc1,
-                fc2,
-                activation,
-                ..
-            } => (fc1, fc2, *activation),
-            _ => return Ok(None),
-        };
+        if !self.has_fused_step() {
+            return Ok(None);
+        }
         let (b, nd) = depth.dims2()?;
         let (be, ne) = embedding.dims2()?;
-        if nd != self.depth_dim || ne != self.embedding_dim || b != be || target.len() != b {
+        if nd != self.depth_dim || ne != self.embedding_dim || b != be {
             bail!(
-                "fusion head: expected depth [B, {}], embedding [B, {}] and B targets, got {:?}, {:?} and {}",
+                "fusion head: expected depth [B, {}] and embedding [B, {}], got {:?} and {:?}",
                 self.depth_dim,
                 self.embedding_dim,
                 depth.dims(),
-                embedding.dims(),
-                target.len()
+                embedding.dims()
             )
         }
         // The constant part of the forward (gate, standardisation, health
@@ -1103,6 +1129,47 @@ impl FusionHead {
             }
             _ => None,
         };
+        Ok(Some(FusedInputs {
+            rows: b,
+            features,
+            health: h,
+            fallback,
+        }))
+    }
+
+    /// [`Self::fused_step`] on its constant part `inputs`
+    /// ([`Self::fused_inputs`] of this head) and the rows' `target`s.
+    pub fn fused_step_on(
+        &self,
+        inputs: &FusedInputs,
+        target: &[f32],
+        with_grads: bool,
+    ) -> Result<FusedStep> {
+        use crate::ops::fusion_step::{step, Dense, StepInputs, StepWeights};
+        let (fc1, fc2, activation) = match &self.head {
+            Head::Conditional {
+                fc1,
+                fc2,
+                activation,
+            }
+            | Head::HealthConditional {
+                fc1,
+                fc2,
+                activation,
+                ..
+            } => (fc1, fc2, *activation),
+            _ => bail!("fusion head: only a conditional head has a fused step"),
+        };
+        let b = inputs.rows;
+        if target.len() != b {
+            bail!("fusion head: {b} rows but {} targets", target.len())
+        }
+        let FusedInputs {
+            features,
+            health: h,
+            fallback,
+            ..
+        } = inputs;
         // The trained weights, read in place.
         let mut layers = vec![fc1, fc2, &self.control.fc1, &self.control.fc2];
         if let Some(cert) = &self.certainty {
@@ -1141,7 +1208,7 @@ impl FusionHead {
             };
             let inputs = StepInputs {
                 rows: b,
-                features: &features,
+                features,
                 health: h.as_deref(),
                 fallback: fallback.as_ref().map(|(m, s)| (m.as_slice(), s.as_slice())),
                 target,
@@ -1150,32 +1217,34 @@ impl FusionHead {
         })??;
         let (loss, huber, nll) = (grads.loss, grads.huber, grads.nll);
         if !grads.with_grads {
-            return Ok(Some(FusedStep {
+            return Ok(FusedStep {
                 loss,
                 huber,
                 nll,
                 grads: Vec::new(),
-            }));
+            });
         }
         let mut parts = vec![grads.cond1, grads.cond2, grads.control1, grads.control2];
         if let Some((g1, g2)) = grads.certainty {
             parts.extend([g1, g2]);
         }
-        let dev = depth.device();
         let mut out = Vec::with_capacity(2 * parts.len());
         for (l, g) in layers.iter().zip(parts) {
             let w = l.weight();
-            out.push((w.clone(), Tensor::from_vec(g.w, w.shape(), dev)?));
+            out.push((w.clone(), Tensor::from_vec(g.w, w.shape(), w.device())?));
             if let Some(bias) = l.bias() {
-                out.push((bias.clone(), Tensor::from_vec(g.b, bias.shape(), dev)?));
+                out.push((
+                    bias.clone(),
+                    Tensor::from_vec(g.b, bias.shape(), bias.device())?,
+                ));
             }
         }
-        Ok(Some(FusedStep {
+        Ok(FusedStep {
             loss,
             huber,
             nll,
             grads: out,
-        }))
+        })
     }
 
     /// Steering only: `([B, 5], [B, 64]) -> [B, 1]`.

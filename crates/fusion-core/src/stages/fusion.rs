@@ -15,6 +15,9 @@
 //! the resolved config and the sha256 of each frozen input in its metadata
 //! (`fusion.inputs`), as does `metrics.json`.
 
+use std::cell::RefCell;
+use std::collections::hash_map::Entry;
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -36,6 +39,7 @@ use crate::features::bank::{self, Pick, SensorBank};
 use crate::features::frozen::{load_prefixed, FrozenFile};
 use crate::features::injection::{training_slots, TrainingSlots};
 use crate::features::store;
+use crate::models::fusion::FusedInputs;
 use crate::models::{build_initialised, fusion, DepthNet, FusionHead, SegNet};
 use crate::train::epoch::{BatchLoss, STREAM_INIT};
 use crate::train::gradients::GradientMap;
@@ -149,6 +153,9 @@ pub const VAL_CONDITIONS: [&str; 4] = ["both", "depth_only", "rgb_only", "rgb_sw
 /// configured): each validation sample under one configured kind in turn.
 pub const VAL_CORRUPTED: &str = "corrupted";
 
+/// Validation batches' fused-step inputs and targets, by (condition, batch).
+type ValInputs = HashMap<(usize, usize), (FusedInputs, Vec<f32>)>;
+
 struct FusionTask<'a> {
     head: &'a FusionHead,
     /// `head` detached: validation records no autograd graph (same bits).
@@ -166,6 +173,10 @@ struct FusionTask<'a> {
     injector: &'a FailureInjector,
     /// Weights of `VAL_CONDITIONS` (and `VAL_CORRUPTED`) in the early-stopping loss.
     mix: [f64; 5],
+    /// The fused step's constant part of each validation batch, by
+    /// (condition, batch): the same every epoch (the gate is fitted before
+    /// training and the pairs are fixed), so computed once.
+    val_inputs: RefCell<ValInputs>,
     baseline: f64,
     batch: usize,
     dev: Device,
@@ -200,20 +211,33 @@ impl FusionTask<'_> {
 impl FusionTask<'_> {
     /// A validation batch's Huber loss, NLL and multipliers: the fused
     /// forward where the head has one, else candle's graph-free forward.
+    /// `batch` is the batch's (condition, index) in validation's fixed order.
     fn val_losses(
         &self,
+        batch: (usize, usize),
         pairs: &[(Pick, Pick)],
         targets: &[usize],
     ) -> Result<(f32, Option<f32>, Option<Tensor>)> {
-        if self.fused {
-            let x = self.bank.batch(pairs, &self.dev)?;
-            let y: Vec<f32> = targets.iter().map(|&i| self.steer[i]).collect();
-            let step =
-                self.head
-                    .fused_step(&x.depth, &x.embedding, x.probes.as_ref(), &y, false)?;
-            if let Some(step) = step {
-                return Ok((step.huber, step.nll, None));
-            }
+        if self.fused && self.head.has_fused_step() {
+            let mut cache = self.val_inputs.borrow_mut();
+            let (inputs, y) = match cache.entry(batch) {
+                Entry::Occupied(o) => o.into_mut(),
+                Entry::Vacant(v) => {
+                    let x = self.bank.batch(pairs, &self.dev)?;
+                    let y: Vec<f32> = targets.iter().map(|&i| self.steer[i]).collect();
+                    let Some(inputs) =
+                        self.head
+                            .fused_inputs(&x.depth, &x.embedding, x.probes.as_ref())?
+                    else {
+                        return Err(Error::Compute(
+                            "fusion head: a fused step without fused inputs".into(),
+                        ));
+                    };
+                    v.insert((inputs, y))
+                }
+            };
+            let step = self.head.fused_step_on(inputs, y, false)?;
+            return Ok((step.huber, step.nll, None));
         }
         let losses = self.loss(&self.val_head, pairs, targets)?;
         let nll = match losses.nll {
@@ -381,10 +405,10 @@ impl Task for FusionTask<'_> {
         for (c, name) in names.iter().enumerate() {
             let (mut sum, mut msum, mut mcount) = (0f64, [0f64; 2], 0usize);
             let positions: Vec<usize> = (0..nv).collect();
-            for chunk in positions.chunks(self.batch) {
+            for (k, chunk) in positions.chunks(self.batch).enumerate() {
                 let pairs = self.val_pairs(c, chunk);
                 let targets: Vec<usize> = chunk.iter().map(|&k| self.val[k]).collect();
-                let (l, nll, m) = self.val_losses(&pairs, &targets)?;
+                let (l, nll, m) = self.val_losses((c, k), &pairs, &targets)?;
                 if let Some(nll) = nll {
                     nll_sum += self.mix[c] * f64::from(nll) * chunk.len() as f64;
                 }
@@ -898,6 +922,7 @@ pub fn run(config_path: &Path, opts: &RunOptions) -> Result<FusionOutcome> {
         val: &split.val,
         injector: &injector,
         mix,
+        val_inputs: RefCell::new(HashMap::new()),
         baseline,
         batch: cfg.training.batch_size,
         dev,
