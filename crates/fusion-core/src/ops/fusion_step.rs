@@ -14,6 +14,8 @@
 //! gradient where its input is >= 0; a clamp passes it strictly inside its
 //! bounds and halves it exactly at a bound (candle's `maximum`/`minimum`).
 
+use super::simd::vector_fn;
+
 /// A linear layer's parameters: `w` `[out, inp]`, `b` `[out]`.
 #[derive(Debug, Clone, Copy)]
 pub struct Dense<'a> {
@@ -82,13 +84,59 @@ pub struct StepGrads {
 /// `y [n, out] = x [n, inp] W^T + b`.
 fn forward(x: &[f32], n: usize, d: &Dense) -> Vec<f32> {
     let mut y = vec![0f32; n * d.out];
-    for (xi, yi) in x.chunks_exact(d.inp).zip(y.chunks_exact_mut(d.out)) {
-        for ((yo, wo), bo) in yi.iter_mut().zip(d.w.chunks_exact(d.inp)).zip(d.b) {
-            let s: f32 = xi.iter().zip(wo).map(|(a, b)| a * b).sum();
-            *yo = s + bo;
+    forward_into(x, d.w, d.b, d.inp, &mut y);
+    y
+}
+
+/// Rows of [`forward`] computed side by side, one per vector lane.
+const ROW_LANES: usize = 8;
+
+vector_fn! {
+    /// [`forward`]'s product into `y` `[n, out]` (`out = b.len()`). Each
+    /// output is the sequential sum `((-0 + x_0 w_0) + x_1 w_1) + ...` then
+    /// `+ b`, as `Iterator::sum` adds (from -0.0, no fused multiply-add), so
+    /// every CPU and every copy gives the same bits. A dot product is a chain
+    /// of dependent adds, so instead of one row at a time `ROW_LANES` rows
+    /// run in the lanes of a vector (their inputs transposed first), each
+    /// lane keeping that order; the last rows go one at a time.
+    fn forward_into(x: &[f32], w: &[f32], b: &[f32], inp: usize, y: &mut [f32]) {
+        let out = b.len();
+        let n = y.len() / out;
+        let blocks = n / ROW_LANES;
+        let mut xt = vec![0f32; inp * ROW_LANES];
+        for blk in 0..blocks {
+            let r0 = blk * ROW_LANES;
+            for (l, xr) in x[r0 * inp..(r0 + ROW_LANES) * inp]
+                .chunks_exact(inp)
+                .enumerate()
+            {
+                for (k, &v) in xr.iter().enumerate() {
+                    xt[k * ROW_LANES + l] = v;
+                }
+            }
+            for (o, (wo, &bo)) in w.chunks_exact(inp).zip(b).enumerate() {
+                let mut acc = [-0.0f32; ROW_LANES];
+                for (xk, &wk) in xt.chunks_exact(ROW_LANES).zip(wo) {
+                    for (a, &v) in acc.iter_mut().zip(xk) {
+                        *a += v * wk;
+                    }
+                }
+                for (l, a) in acc.iter().enumerate() {
+                    y[(r0 + l) * out + o] = a + bo;
+                }
+            }
+        }
+        let r0 = blocks * ROW_LANES;
+        for (xi, yi) in x[r0 * inp..n * inp]
+            .chunks_exact(inp)
+            .zip(y[r0 * out..].chunks_exact_mut(out))
+        {
+            for ((yo, wo), bo) in yi.iter_mut().zip(w.chunks_exact(inp)).zip(b) {
+                let s: f32 = xi.iter().zip(wo).map(|(a, b)| a * b).sum();
+                *yo = s + bo;
+            }
         }
     }
-    y
 }
 
 /// Accumulates the weight and bias gradients of `y = x W^T + b` from `g`
@@ -97,26 +145,43 @@ fn backward(x: &[f32], d: &Dense, g: &[f32], want_dx: bool) -> (DenseGrad, Optio
     let mut gw = vec![0f32; d.out * d.inp];
     let mut gb = vec![0f32; d.out];
     let n = g.len() / d.out;
-    for (xi, gi) in x.chunks_exact(d.inp).zip(g.chunks_exact(d.out)) {
-        for ((gwo, gbo), &go) in gw.chunks_exact_mut(d.inp).zip(gb.iter_mut()).zip(gi) {
-            *gbo += go;
-            for (w, &xk) in gwo.iter_mut().zip(xi) {
-                *w += go * xk;
-            }
-        }
-    }
+    weight_grads(x, g, d.inp, &mut gw, &mut gb);
     let dx = want_dx.then(|| {
         let mut dx = vec![0f32; n * d.inp];
-        for (dxi, gi) in dx.chunks_exact_mut(d.inp).zip(g.chunks_exact(d.out)) {
-            for (wo, &go) in d.w.chunks_exact(d.inp).zip(gi) {
-                for (v, &w) in dxi.iter_mut().zip(wo) {
-                    *v += go * w;
-                }
-            }
-        }
+        input_grads(g, d.w, d.inp, &mut dx);
         dx
     });
     (DenseGrad { w: gw, b: gb }, dx)
+}
+
+vector_fn! {
+    /// `gw += g^T x`, `gb += sum of g`, row after row (the loops over `k`
+    /// are independent lanes: the same bits in every copy).
+    fn weight_grads(x: &[f32], g: &[f32], inp: usize, gw: &mut [f32], gb: &mut [f32]) {
+        let out = gb.len();
+        for (xi, gi) in x.chunks_exact(inp).zip(g.chunks_exact(out)) {
+            for ((gwo, gbo), &go) in gw.chunks_exact_mut(inp).zip(gb.iter_mut()).zip(gi) {
+                *gbo += go;
+                for (w, &xk) in gwo.iter_mut().zip(xi) {
+                    *w += go * xk;
+                }
+            }
+        }
+    }
+}
+
+vector_fn! {
+    /// `dx += g w`, output after output per row.
+    fn input_grads(g: &[f32], w: &[f32], inp: usize, dx: &mut [f32]) {
+        let out = w.len() / inp;
+        for (dxi, gi) in dx.chunks_exact_mut(inp).zip(g.chunks_exact(out)) {
+            for (wo, &go) in w.chunks_exact(inp).zip(gi) {
+                for (v, &wk) in dxi.iter_mut().zip(wo) {
+                    *v += go * wk;
+                }
+            }
+        }
+    }
 }
 
 fn relu(v: &mut [f32]) {
@@ -278,5 +343,78 @@ pub fn step(w: &StepWeights, x: &StepInputs, with_grads: bool) -> StepGrads {
         control1: g_k1,
         control2: g_k2,
         certainty,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The one-row-at-a-time product [`forward_into`] replaced.
+    fn forward_rowwise(x: &[f32], n: usize, d: &Dense) -> Vec<f32> {
+        let mut y = vec![0f32; n * d.out];
+        for (xi, yi) in x.chunks_exact(d.inp).zip(y.chunks_exact_mut(d.out)) {
+            for ((yo, wo), bo) in yi.iter_mut().zip(d.w.chunks_exact(d.inp)).zip(d.b) {
+                let s: f32 = xi.iter().zip(wo).map(|(a, b)| a * b).sum();
+                *yo = s + bo;
+            }
+        }
+        y
+    }
+
+    #[test]
+    fn rows_in_vector_lanes_give_the_rowwise_bits() {
+        let mut rng = fusion_sim::Rng::new(7);
+        for (n, inp, out) in [
+            (0, 5, 3),
+            (1, 1, 1),
+            (7, 76, 10),
+            (8, 85, 10),
+            (9, 92, 1),
+            (33, 69, 16),
+            (32, 10, 16),
+        ] {
+            let mut x: Vec<f32> = (0..n * inp).map(|_| rng.normal() as f32).collect();
+            // ReLU outputs: whole rows of zeros, and negative zeros.
+            for (i, v) in x.iter_mut().enumerate() {
+                if (i / inp) % 3 == 1 || i % 5 == 0 {
+                    *v = v.max(0.0);
+                }
+                if i % 7 == 0 {
+                    *v = -0.0;
+                }
+            }
+            let mut w: Vec<f32> = (0..out * inp).map(|_| rng.normal() as f32).collect();
+            let mut b: Vec<f32> = (0..out).map(|_| rng.normal() as f32).collect();
+            // An exactly zero sum keeps its sign through a -0.0 bias: a zero
+            // first row against an all-negative first output, whose products
+            // are all -0.0 (so the sum's start value shows).
+            b[0] = -0.0;
+            if n > 0 {
+                x[..inp].fill(0.0);
+                for v in &mut w[..inp] {
+                    *v = -v.abs() - 0.5;
+                }
+            }
+            let d = Dense {
+                w: &w,
+                b: &b,
+                inp,
+                out,
+            };
+            let want = forward_rowwise(&x, n, &d);
+            for portable in [false, true] {
+                crate::ops::simd::FORCE_PORTABLE
+                    .store(portable, std::sync::atomic::Ordering::Relaxed);
+                let got = forward(&x, n, &d);
+                let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+                assert_eq!(
+                    bits(&got),
+                    bits(&want),
+                    "n {n} inp {inp} out {out} portable {portable}"
+                );
+            }
+            crate::ops::simd::FORCE_PORTABLE.store(false, std::sync::atomic::Ordering::Relaxed);
+        }
     }
 }
