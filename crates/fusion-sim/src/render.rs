@@ -221,6 +221,8 @@ pub struct Renderer {
     bounds: Vec<SegmentBound>,
     /// Per run of pixels, the segments that can hold its ground points.
     near: NearSegments,
+    /// Shade the RGB image ([`Renderer::set_colour`]).
+    colour: bool,
     solids: Vec<LocalSolid>,
 }
 
@@ -242,11 +244,21 @@ impl Renderer {
             bounds: Vec::new(),
             near: NearSegments::default(),
             solids: Vec::new(),
+            colour: true,
         }
     }
 
     pub fn camera(&self) -> &CameraSpec {
         &self.camera
+    }
+
+    /// Whether [`Renderer::render`] shades the RGB image (the default). Off,
+    /// a frame keeps its depth and classes, which come from the same ray
+    /// hits, and its RGB is black: for a driver that never looks at the
+    /// colour image (a drive with the RGB camera failed), whose shading is
+    /// a third of the renderer's time.
+    pub fn set_colour(&mut self, colour: bool) {
+        self.colour = colour;
     }
 
     /// Renders the view from `pose` into `out` (resized if needed).
@@ -345,13 +357,17 @@ impl Renderer {
         let offset = [cam_x as f32, cam_y as f32];
         let sun = atmosphere.sun_direction();
         for (i, hit) in self.hits.iter().enumerate() {
-            let d = self.dirs[i];
-            let rgb = shade(hit, d, [offset[0], offset[1], oz], atmosphere, sun);
-            out.rgb[i * 3..i * 3 + 3].copy_from_slice(&rgb.map(to_u8));
+            if self.colour {
+                let d = self.dirs[i];
+                let rgb = shade(hit, d, [offset[0], offset[1], oz], atmosphere, sun);
+                out.rgb[i * 3..i * 3 + 3].copy_from_slice(&rgb.map(to_u8));
+            }
             out.depth_m[i] = hit.t.min(MAX_DEPTH_M);
             out.class[i] = hit.class;
         }
-        if atmosphere.rain > 0.0 {
+        if !self.colour {
+            out.rgb.fill(0);
+        } else if atmosphere.rain > 0.0 {
             draw_rain(out, atmosphere, noise_seed);
         }
     }
@@ -1259,6 +1275,29 @@ mod tests {
             }
         }
         assert!(checked > 3000, "only {checked} road pixels");
+    }
+
+    #[test]
+    fn without_colour_a_frame_keeps_its_depth_and_classes_and_is_black() {
+        let world = world(7, &TrackConfig::default());
+        let cam = CameraSpec::default();
+        let mut renderer = Renderer::new(cam);
+        let (mut shaded, mut plain) = (Frame::new(128, 128), Frame::new(128, 128));
+        let turn_s = world.track.turns()[0].0;
+        for (s, weather) in [
+            (15.0, Weather::ClearNoon),
+            (turn_s + 8.0, Weather::MidRainSunset),
+        ] {
+            let a = Atmosphere::of(weather);
+            renderer.set_colour(true);
+            renderer.render(&world, view(&world, s), &a, 3, &mut shaded);
+            renderer.set_colour(false);
+            renderer.render(&world, view(&world, s), &a, 3, &mut plain);
+            assert_eq!(plain.depth_m, shaded.depth_m);
+            assert_eq!(plain.class, shaded.class);
+            assert!(plain.rgb.iter().all(|&v| v == 0));
+            assert!(shaded.rgb.iter().any(|&v| v > 0));
+        }
     }
 
     #[test]

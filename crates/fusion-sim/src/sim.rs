@@ -358,6 +358,12 @@ impl Simulator {
         self.steps
     }
 
+    /// Whether [`Simulator::observe`] shades the RGB image (the default;
+    /// [`Renderer::set_colour`]).
+    pub fn set_colour(&mut self, colour: bool) {
+        self.renderer.set_colour(colour);
+    }
+
     /// Renders the camera at the current pose.
     pub fn observe(&mut self) -> &Frame {
         let pose = ViewPose {

@@ -11,7 +11,7 @@ use rayon::prelude::*;
 
 use super::artifacts::{sim_config, Head, Producers, TestSet};
 use super::catalogue::{self, HeadView, SetView};
-use super::closed_loop::{drive, summarise, DriveResult};
+use super::closed_loop::{drive_seeing, summarise, DriveResult};
 use super::figures::{
     catalogue_heatmap, class_colours, colourise, multiplier_traces, trajectory_figure,
 };
@@ -596,8 +596,17 @@ fn drive_model(
     };
     // One steerer per drive: a blanked sensor's producer pass runs once.
     let mut steerer = FrameSteerer::new(&p.seg, &p.depth, head, blank);
-    drive(sim, weather, scenario, &cfg.closed_loop.drive, |frame| {
-        let images = Images::from_frame(frame, p.max_depth_m);
-        steerer.steer(&images).map_or(0.0, |out| out.steer)
-    })
+    // A blanked RGB camera is never looked at: its frames go unshaded.
+    let colour = !blank.rgb;
+    drive_seeing(
+        sim,
+        weather,
+        scenario,
+        &cfg.closed_loop.drive,
+        colour,
+        |frame| {
+            let images = Images::from_frame(frame, p.max_depth_m);
+            steerer.steer(&images).map_or(0.0, |out| out.steer)
+        },
+    )
 }

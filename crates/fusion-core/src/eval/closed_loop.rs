@@ -235,9 +235,23 @@ pub fn drive(
     weather: Weather,
     scenario: &EpisodeScenario,
     cfg: &DriveConfig,
+    policy: impl FnMut(&Frame) -> f64,
+) -> DriveResult {
+    drive_seeing(sim_cfg, weather, scenario, cfg, true, policy)
+}
+
+/// [`drive`], the frames' RGB shaded only when `colour` (a policy whose RGB
+/// camera failed reads only their depth: `Simulator::set_colour`).
+pub fn drive_seeing(
+    sim_cfg: &SimConfig,
+    weather: Weather,
+    scenario: &EpisodeScenario,
+    cfg: &DriveConfig,
+    colour: bool,
     mut policy: impl FnMut(&Frame) -> f64,
 ) -> DriveResult {
     let mut sim = Simulator::new(sim_cfg.clone(), weather, scenario.start);
+    sim.set_colour(colour);
     let start_s = scenario.start.start_s;
     let ahead: Vec<RouteJunction> = sim
         .world()
