@@ -284,21 +284,8 @@ fn a_gated_heads_ablation_cells_say_what_its_gate_did() {
     let head = t
         .runs()
         .join("fusion-health-gate/seed-1/fusion.safetensors");
-    let bytes = std::fs::read(&head).unwrap();
-    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
-    let kept: Vec<(String, safetensors::tensor::TensorView<'_>)> = st
-        .tensors()
-        .into_iter()
-        .filter(|(n, _)| n != "health.gate.fused_weight")
-        .collect();
-    assert_eq!(
-        kept.len() + 1,
-        st.len(),
-        "the ci gated head has a path blend"
-    );
     let cut = t.runs().join("no-blend.safetensors");
-    safetensors::serialize_to_file(kept, meta.metadata().clone(), &cut).unwrap();
+    without_tensor(&head, "health.gate.fused_weight", &cut);
     let cfg = t.config("eval.toml", |s| {
         eval_with_models(&s, &["conditional", "multiplier", "health, gated"], 30)
             .replace("enabled = true", "enabled = false")
@@ -313,20 +300,27 @@ fn a_gated_heads_ablation_cells_say_what_its_gate_did() {
     assert!(!t.runs().join("eval-no-blend").exists());
 }
 
-#[test]
-fn a_health_head_without_its_fit_is_refused() {
-    let t = trained();
-    let head = t.runs().join("fusion-health/seed-1/fusion.safetensors");
-    let bytes = std::fs::read(&head).unwrap();
+/// Writes `head` without its tensor `name` (which it must have) to `out`,
+/// metadata kept.
+fn without_tensor(head: &std::path::Path, name: &str, out: &std::path::Path) {
+    let bytes = std::fs::read(head).unwrap();
     let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
     let kept: Vec<(String, safetensors::tensor::TensorView<'_>)> = st
         .tensors()
         .into_iter()
-        .filter(|(n, _)| n != "health.embedding.precision")
+        .filter(|(n, _)| n != name)
         .collect();
+    assert_eq!(kept.len() + 1, st.len(), "{} has no {name}", head.display());
+    safetensors::serialize_to_file(kept, meta.metadata().clone(), out).unwrap();
+}
+
+#[test]
+fn a_health_head_without_its_fit_is_refused() {
+    let t = trained();
+    let head = t.runs().join("fusion-health/seed-1/fusion.safetensors");
     let cut = t.runs().join("cut.safetensors");
-    safetensors::serialize_to_file(kept, meta.metadata().clone(), &cut).unwrap();
+    without_tensor(&head, "health.embedding.precision", &cut);
     let cfg = eval_config(t, "eval-cut", |s| {
         s.replace(head.to_str().unwrap(), cut.to_str().unwrap())
     });

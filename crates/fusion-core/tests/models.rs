@@ -530,15 +530,57 @@ fn rgb_replaced(margins: &[f32], gate: &fusion_core::models::health::GateFit) ->
         .collect()
 }
 
+/// `b` random rows (depth, embedding, probes from `Rng::new(rows_seed)`)
+/// and a health head of `cfg` (initialised from `seed`) with its health
+/// constants fitted on them.
+struct HealthCase {
+    vm: VarMap,
+    head: FusionHead,
+    d: Tensor,
+    e: Tensor,
+    qv: Vec<f32>,
+    q: Tensor,
+    /// `[b, 2]` gate scores (depth, RGB), row-major.
+    scores: Vec<f32>,
+}
+
+impl HealthCase {
+    fn new(cfg: &FusionConfig, rows_seed: u64, b: usize, seed: u64) -> HealthCase {
+        use fusion_core::models::health::fit;
+        let mut rng = Rng::new(rows_seed);
+        let d = randn(&mut rng, &[b, 5], 1.0);
+        let e = randn(&mut rng, &[b, 64], 1.0);
+        let (qv, q) = health_probes(&mut rng, b);
+        let (vm, head) = build(seed, |vb| FusionHead::new(cfg, vb));
+        let rows: Vec<usize> = (0..b).collect();
+        let (rgb_q, depth_q) = split_probes(&qv);
+        let f = fit(&flat(&e), 64, &flat(&d), 5, &rgb_q, &depth_q, &rows).unwrap();
+        head.set_health_fit(&vm, &f).unwrap();
+        let scores = flat(&head.gate_scores(&d, &e, &q).unwrap());
+        HealthCase {
+            vm,
+            head,
+            d,
+            e,
+            qv,
+            q,
+            scores,
+        }
+    }
+
+    /// Column `c` of the gate scores (0 depth, 1 RGB), ascending.
+    fn sorted(&self, c: usize) -> Vec<f32> {
+        let mut v: Vec<f32> = self.scores.iter().skip(c).step_by(2).copied().collect();
+        v.sort_by(f32::total_cmp);
+        v
+    }
+}
+
 #[test]
 fn the_health_gate_feeds_a_gated_sensor_exactly_its_blank_input() {
-    use fusion_core::models::health::{fit, GateFit, RGB_PROBES};
+    use fusion_core::models::health::{GateFit, RGB_PROBES};
     let b = 16;
     let w = RGB_PROBES + 2;
-    let mut rng = Rng::new(9);
-    let d = randn(&mut rng, &[b, 5], 1.0);
-    let e = randn(&mut rng, &[b, 64], 1.0);
-    let (qv, q) = health_probes(&mut rng, b);
     let cfg = FusionConfig {
         mode: FusionMode::HealthConditional,
         certainty: true,
@@ -547,24 +589,25 @@ fn the_health_gate_feeds_a_gated_sensor_exactly_its_blank_input() {
         gate_fallback: Some(fusion::GateFallback::Head),
         ..Default::default()
     };
-    let (vm, head) = build(3, |vb| FusionHead::new(&cfg, vb));
+    let case = HealthCase::new(&cfg, 9, b, 3);
+    let columns = [case.sorted(0), case.sorted(1)];
+    let sorted = |c: usize| columns[c].clone();
+    let HealthCase {
+        vm,
+        head,
+        d,
+        e,
+        qv,
+        q,
+        ..
+    } = case;
     assert!(head.has_gate());
     assert!(!head.has_depth_net_fallback());
-    let rows: Vec<usize> = (0..b).collect();
-    let (rgb_q, depth_q) = split_probes(&qv);
-    let f = fit(&flat(&e), 64, &flat(&d), 5, &rgb_q, &depth_q, &rows).unwrap();
-    head.set_health_fit(&vm, &f).unwrap();
     // Unfitted, the gate never fires.
     let open = head.forward_with_probes(&d, &e, Some(&q)).unwrap();
     assert!(flat(open.gate.as_ref().unwrap()).iter().all(|&m| m < 0.0));
     // Thresholds at the median score: about half the rows of each sensor
     // gated; the medians at the smallest score.
-    let scores = flat(&head.gate_scores(&d, &e, &q).unwrap());
-    let sorted = |c: usize| {
-        let mut v: Vec<f32> = scores.iter().skip(c).step_by(2).copied().collect();
-        v.sort_by(f32::total_cmp);
-        v
-    };
     let blank_e: Vec<f32> = (0..64).map(|i| i as f32 * 0.01).collect();
     let blank_d = vec![0.5f32; 5];
     let gate = GateFit {
@@ -648,13 +691,9 @@ fn the_health_gate_feeds_a_gated_sensor_exactly_its_blank_input() {
 
 #[test]
 fn the_path_blend_mixes_the_fused_and_rgb_paths_of_frames_the_gate_passes() {
-    use fusion_core::models::health::{fit, GateFit, RGB_PROBES};
+    use fusion_core::models::health::{GateFit, RGB_PROBES};
     let b = 24;
     let w = RGB_PROBES + 2;
-    let mut rng = Rng::new(13);
-    let d = randn(&mut rng, &[b, 5], 1.0);
-    let e = randn(&mut rng, &[b, 64], 1.0);
-    let (qv, q) = health_probes(&mut rng, b);
     let cfg = FusionConfig {
         mode: FusionMode::HealthConditional,
         certainty: true,
@@ -663,18 +702,19 @@ fn the_path_blend_mixes_the_fused_and_rgb_paths_of_frames_the_gate_passes() {
         path_blend: Some(fusion::PathBlend::Validation),
         ..Default::default()
     };
-    let (vm, head) = build(6, |vb| FusionHead::new(&cfg, vb));
+    let case = HealthCase::new(&cfg, 13, b, 6);
+    let columns = [case.sorted(0), case.sorted(1)];
+    let sorted = |c: usize| columns[c].clone();
+    let HealthCase {
+        vm,
+        head,
+        d,
+        e,
+        qv,
+        q,
+        ..
+    } = case;
     assert!(head.has_path_blend());
-    let rows: Vec<usize> = (0..b).collect();
-    let (rgb_q, depth_q) = split_probes(&qv);
-    let f = fit(&flat(&e), 64, &flat(&d), 5, &rgb_q, &depth_q, &rows).unwrap();
-    head.set_health_fit(&vm, &f).unwrap();
-    let scores = flat(&head.gate_scores(&d, &e, &q).unwrap());
-    let sorted = |c: usize| {
-        let mut v: Vec<f32> = scores.iter().skip(c).step_by(2).copied().collect();
-        v.sort_by(f32::total_cmp);
-        v
-    };
     let blank_d = vec![0.5f32; 5];
     let blank_dq = vec![1.0f32, 0.0];
     let gate = GateFit {
