@@ -398,6 +398,27 @@ fn constant<S: Into<candle_core::Shape>>(
     Ok(vb.get_with_hints(shape, name, init)?.detach())
 }
 
+/// A head's VarMap, locked for setting its constants.
+fn lock_constants(
+    varmap: &VarMap,
+) -> Result<std::sync::MutexGuard<'_, std::collections::HashMap<String, candle_core::Var>>> {
+    varmap
+        .data()
+        .lock()
+        .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))
+}
+
+/// The variable `key` of a locked head VarMap ([`lock_constants`]).
+fn constant_var<'a>(
+    data: &'a std::collections::HashMap<String, candle_core::Var>,
+    key: &str,
+) -> Result<&'a candle_core::Var> {
+    match data.get(key) {
+        Some(var) => Ok(var),
+        None => bail!("fusion head: {key} is not in this head's VarMap"),
+    }
+}
+
 /// `[B, N]` rows of `x` where `mask` `[B, 1]` is set replaced by `row` `[N]`.
 fn replace_rows(mask: &Tensor, row: &Tensor, x: &Tensor) -> Result<Tensor> {
     let shape = x.shape();
@@ -839,10 +860,7 @@ impl FusionHead {
                 self.embedding_dim,
             ),
         ];
-        let data = varmap
-            .data()
-            .lock()
-            .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+        let data = lock_constants(varmap)?;
         for (name, mean, std, dim) in parts {
             if mean.len() != dim || std.len() != dim {
                 bail!("fusion head: {name} statistics must have {dim} entries")
@@ -852,9 +870,7 @@ impl FusionHead {
             }
             for (what, values) in [("mean", mean), ("std", std)] {
                 let key = format!("{STATS_PREFIX}.{name}.{what}");
-                let Some(var) = data.get(&key) else {
-                    bail!("fusion head: {key} is not in this head's VarMap")
-                };
+                let var = constant_var(&data, &key)?;
                 var.set(&Tensor::from_slice(values, dim, var.device())?)?;
             }
         }
@@ -866,10 +882,7 @@ impl FusionHead {
         if !self.needs_probes() {
             bail!("fusion head: only a health-conditional head has health constants")
         }
-        let data = varmap
-            .data()
-            .lock()
-            .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+        let data = lock_constants(varmap)?;
         let n = health::N_SIGNALS;
         let (de, dd) = (self.embedding_dim, self.depth_dim);
         let na = health::APPEARANCE_DIM;
@@ -901,9 +914,7 @@ impl FusionHead {
         ];
         for (name, values, shape) in parts {
             let key = format!("{HEALTH_PREFIX}.{name}");
-            let Some(var) = data.get(&key) else {
-                bail!("fusion head: {key} is not in this head's VarMap")
-            };
+            let var = constant_var(&data, &key)?;
             var.set(&Tensor::from_slice(values, shape.as_slice(), var.device())?)?;
         }
         Ok(())
@@ -914,10 +925,7 @@ impl FusionHead {
         if !self.has_gate() {
             bail!("fusion head: only a health-conditional head with gate_false_alarm has a gate")
         }
-        let data = varmap
-            .data()
-            .lock()
-            .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+        let data = lock_constants(varmap)?;
         let parts: [(&str, &[f32]); 11] = [
             ("depth.threshold", &[fit.depth_threshold]),
             ("rgb.threshold", &[fit.rgb_threshold]),
@@ -933,9 +941,7 @@ impl FusionHead {
         ];
         for (name, values) in parts {
             let key = format!("{HEALTH_PREFIX}.gate.{name}");
-            let Some(var) = data.get(&key) else {
-                bail!("fusion head: {key} is not in this head's VarMap")
-            };
+            let var = constant_var(&data, &key)?;
             if var.elem_count() != values.len() {
                 bail!("fusion head: {key} needs {} values", var.elem_count())
             }
@@ -966,19 +972,14 @@ impl FusionHead {
         if self.fallback().is_none() {
             bail!("fusion head: only a gated health head with gate_fallback = \"depth-net\" has a fallback")
         }
-        let data = varmap
-            .data()
-            .lock()
-            .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
+        let data = lock_constants(varmap)?;
         for name in FALLBACK_TENSORS {
             let key = format!("{HEALTH_PREFIX}.gate.{name}");
             let want = name.replacen("fallback.", "control.", 1);
             let Some((_, t)) = control.iter().find(|(n, _)| *n == want) else {
                 bail!("fusion head: the depth net has no {want}")
             };
-            let Some(var) = data.get(&key) else {
-                bail!("fusion head: {key} is not in this head's VarMap")
-            };
+            let var = constant_var(&data, &key)?;
             if var.dims() != t.dims() {
                 bail!(
                     "fusion head: {key} is {:?} but the depth net's {want} is {:?}",
@@ -1319,13 +1320,8 @@ impl FusionHead {
             bail!("fusion head: fused weight {w} is not in [0, 1]")
         }
         let key = format!("{HEALTH_PREFIX}.gate.{FUSED_WEIGHT_TENSOR}");
-        let data = varmap
-            .data()
-            .lock()
-            .map_err(|_| candle_core::Error::Msg("VarMap lock poisoned".into()))?;
-        let Some(var) = data.get(&key) else {
-            bail!("fusion head: {key} is not in this head's VarMap")
-        };
+        let data = lock_constants(varmap)?;
+        let var = constant_var(&data, &key)?;
         var.set(&Tensor::from_slice(&[w], 1, var.device())?)
     }
 
